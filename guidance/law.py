@@ -1,0 +1,273 @@
+"""The guidance law of Yan, Guan and Tan (2010), vectorised over the whole swarm.
+
+Pure numpy: arrays in, arrays out, no I/O, no clock. Everything is planar and in one
+shared frame (metres, m/s); the caller picks the frame (the swarm frame is north-east).
+
+Each agent i is in one of two branches (the paper's behaviour rule):
+
+* tracking (Section 3.1), when no other agent is closer than ``r``: its velocity is
+  planned so that the velocity relative to the target points down the gradient of the
+  attractive plus repulsive potential (eq. 10 to 14);
+* repelling (Section 3.2), when it has neighbours closer than ``r``: it ignores the
+  target and is pushed out of their influence, still avoiding obstacles (eq. 18).
+
+Either result is saturated at ``v_max`` (Theorem 3). See ``docs/guidance-law.md`` for the
+derivation, the extension to several obstacles and every degenerate-input rule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "LawParams",
+    "LawResult",
+    "TRACKING",
+    "REPELLING",
+    "BRANCH_NAMES",
+    "setpoints",
+    "evaluate",
+    "validate_inputs",
+]
+
+TRACKING = 0
+REPELLING = 1
+BRANCH_NAMES = ("tracking", "repelling")
+
+# Below this length (m) a relative vector has no usable direction.
+_EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class LawParams:
+    """Gains and radii of the law; defaults are the paper's Section 4 values.
+
+    xi1:     attraction gain (1/s).
+    xi2:     obstacle repulsion gain (m^3/s).
+    rho0:    obstacle influence threshold: clearance (m) below which an obstacle pushes.
+    q_d:     desired inter-agent distance (m); the paper takes it larger than ``r``.
+    r:       neighbour influence radius (m).
+    v_max:   speed limit of the setpoint (m/s).
+    rho_min: guard (m): clearances and neighbour distances are floored at it, so an
+             agent on or inside an obstacle, or on top of a neighbour, gets the
+             strongest finite push instead of a division by zero.
+    """
+
+    xi1: float = 2.0
+    xi2: float = 1.0
+    rho0: float = 0.3
+    q_d: float = 0.5
+    r: float = 0.2
+    v_max: float = 2.0
+    rho_min: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise ValueError(f"LawParams.{f.name}: expected a positive number, got {value!r}")
+            if not math.isfinite(float(value)) or float(value) <= 0.0:
+                raise ValueError(f"LawParams.{f.name}: expected a positive finite number, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+
+
+@dataclass(frozen=True)
+class LawResult:
+    """What one evaluation of the law gives, per agent.
+
+    setpoints:        (N, 2) float64, commanded velocity (m/s).
+    branch:           (N,) int8, ``TRACKING`` (0) or ``REPELLING`` (1).
+    neighbour_counts: (N,) int64, agents strictly closer than ``r``.
+    obstacle_active:  (N,) bool, some obstacle is within its influence band (clearance <= rho0).
+    saturated:        (N,) bool, the raw command exceeded ``v_max`` and was scaled down.
+    """
+
+    setpoints: np.ndarray
+    branch: np.ndarray
+    neighbour_counts: np.ndarray
+    obstacle_active: np.ndarray
+    saturated: np.ndarray
+
+
+def _as_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a numeric array of shape {_shape_text(shape)}: {exc}") from None
+    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
+        raise ValueError(f"{name}: expected shape {_shape_text(shape)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains NaN or infinity")
+    return arr
+
+
+def _shape_text(shape: tuple[int | None, ...]) -> str:
+    return "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+
+
+def validate_inputs(
+    positions: object, target_pos: object, target_vel: object, obstacles: object
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Check and convert the law's inputs; raise ``ValueError`` naming the bad argument."""
+    q = _as_array("positions", positions, (None, 2))
+    q_tar = _as_array("target_pos", target_pos, (2,))
+    v_tar = _as_array("target_vel", target_vel, (2,))
+    if obstacles is None or (hasattr(obstacles, "__len__") and len(obstacles) == 0):  # type: ignore[arg-type]
+        obs = np.zeros((0, 5))
+    else:
+        obs = _as_array("obstacles", obstacles, (None, 5))
+        if np.any(obs[:, 4] < 0.0):
+            raise ValueError("obstacles: radius (column 4) must be >= 0")
+    return q, q_tar, v_tar, obs
+
+
+def setpoints(
+    positions: np.ndarray,
+    target_pos: np.ndarray,
+    target_vel: np.ndarray,
+    obstacles: np.ndarray,
+    params: LawParams = LawParams(),
+) -> np.ndarray:
+    """Commanded planar velocity of every agent (m/s), shape (N, 2) float64.
+
+    positions:  (N, 2) agent positions (m).
+    target_pos: (2,) target position (m); target_vel: (2,) its velocity (m/s).
+    obstacles:  (M, 5) rows ``[x, y, vx, vy, radius]`` (m, m/s, m); M may be 0.
+    """
+    return evaluate(positions, target_pos, target_vel, obstacles, params).setpoints
+
+
+def evaluate(
+    positions: np.ndarray,
+    target_pos: np.ndarray,
+    target_vel: np.ndarray,
+    obstacles: np.ndarray,
+    params: LawParams = LawParams(),
+) -> LawResult:
+    """Like :func:`setpoints`, plus each agent's branch and neighbour count (see LawResult)."""
+    q, q_tar, v_tar, obs = validate_inputs(positions, target_pos, target_vel, obstacles)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        result = _evaluate(q, q_tar, v_tar, obs, params)
+        bad = ~np.all(np.isfinite(result.setpoints), axis=1)
+        if np.any(bad):
+            result.setpoints[bad] = _far_field(q[bad], q_tar, params)
+            result.saturated[bad] = True
+    return result
+
+
+def _evaluate(q: np.ndarray, q_tar: np.ndarray, v_tar: np.ndarray, obs: np.ndarray, p: LawParams) -> LawResult:
+    n = q.shape[0]
+
+    # --- obstacles: weight mu_k and unit vector n_k = q_ao/|q_ao| for every (agent, obstacle)
+    # mu_k |q_ao_k| = xi2/rho (1/rho - 1/rho0) inside the band, so the push is written with
+    # the unit vector; that keeps an agent at an obstacle's centre finite.
+    q_ao = obs[None, :, 0:2] - q[:, None, :]  # (N, M, 2)
+    d_ao = np.hypot(q_ao[..., 0], q_ao[..., 1])  # (N, M)
+    rho = np.maximum(d_ao - obs[None, :, 4], p.rho_min)
+    inside_band = rho <= p.rho0
+    push = np.where(inside_band, p.xi2 / rho * (1.0 / rho - 1.0 / p.rho0), 0.0)  # mu_k |q_ao_k|
+    # At the centre there is no direction: push along -x, deterministically.
+    centred = d_ao < _EPS
+    n_ao = np.where(centred[..., None], np.array([1.0, 0.0]), q_ao / np.where(centred, 1.0, d_ao)[..., None])
+    obstacle_push = np.einsum("nm,nmc->nc", push, n_ao)  # sum_k mu_k q_ao_k, (N, 2)
+
+    # --- neighbours: pairs strictly closer than r, from a KD-tree (scales as N log N)
+    pairs = _close_pairs(q, p.r)
+    i_idx, j_idx = pairs[:, 0], pairs[:, 1]
+    q_ij = q[i_idx] - q[j_idx]  # from j to i, (P, 2)
+    d_ij = np.hypot(q_ij[:, 0], q_ij[:, 1])
+    coincident = d_ij < _EPS
+    # Coincident agents: the lower index is pushed along -x, the higher along +x.
+    u_ij = np.where(coincident[:, None], np.array([-1.0, 0.0]), q_ij / np.where(coincident, 1.0, d_ij)[:, None])
+    d_eff = np.maximum(d_ij, p.rho_min)
+    # -(1 - q_d/|q_ij|) q_ij / |q_ij|^2, pushing i away from j (and j away from i)
+    f_ij = (-(1.0 - p.q_d / d_eff) / d_eff)[:, None] * u_ij
+    repulsion = np.zeros((n, 2))
+    np.add.at(repulsion, i_idx, f_ij)
+    np.add.at(repulsion, j_idx, -f_ij)
+    counts = np.bincount(i_idx, minlength=n) + np.bincount(j_idx, minlength=n)
+    repelling = counts > 0
+
+    # --- Section 3.1, vector form of eq. 10 to 14
+    q_at = q_tar[None, :] - q  # (N, 2)
+    d_at = np.hypot(q_at[:, 0], q_at[:, 1])
+    g = p.xi1 * q_at - obstacle_push  # gradient direction of U_att + U_rep
+    g_norm = np.hypot(g[:, 0], g[:, 1])
+    no_gradient = g_norm < _EPS
+    e = g / np.where(no_gradient, 1.0, g_norm)[:, None]
+    e_perp = np.stack([-e[:, 1], e[:, 0]], axis=1)
+    lam = push / (p.xi1 * np.maximum(d_at, _EPS))[:, None]  # lambda_k, (N, M)
+    v_obs_along = np.einsum("mc,nmc->nm", obs[:, 2:4], n_ao)  # v_obs_k . q_ao_k/|q_ao_k|
+    along = np.abs(e @ v_tar + p.xi1 * d_at - np.sum(lam * v_obs_along, axis=1))
+    across = e_perp @ v_tar
+    u_track = along[:, None] * e + across[:, None] * e_perp
+    u_track[no_gradient] = v_tar  # agent at the target with no obstacle push: match it
+
+    # --- Section 3.2, eq. 18
+    u_repel = repulsion - obstacle_push
+
+    u = np.where(repelling[:, None], u_repel, u_track)
+    speed = np.hypot(u[:, 0], u[:, 1])
+    saturated = speed > p.v_max
+    u = np.where(saturated[:, None], u * (p.v_max / np.where(saturated, speed, 1.0))[:, None], u)
+
+    return LawResult(
+        setpoints=np.ascontiguousarray(u, dtype=np.float64),
+        branch=repelling.astype(np.int8),
+        neighbour_counts=counts.astype(np.int64),
+        obstacle_active=np.any(inside_band, axis=1) if obs.shape[0] else np.zeros(n, dtype=bool),
+        saturated=saturated,
+    )
+
+
+def _close_pairs(q: np.ndarray, r: float) -> np.ndarray:
+    """Index pairs (i < j) with |q_i - q_j| < r strictly, shape (P, 2) int64."""
+    empty = np.zeros((0, 2), dtype=np.int64)
+    if q.shape[0] < 2:
+        return empty
+    # The KD-tree overflows on coordinates near the float64 limit. Out there the spacing
+    # of floats is far above any r, so only identical points can be neighbours.
+    huge = np.any(np.abs(q) > _HUGE, axis=1)
+    normal_idx = np.flatnonzero(~huge)
+    found = [empty]
+    if normal_idx.size >= 2:
+        pairs = cKDTree(q[normal_idx]).query_pairs(r, output_type="ndarray")  # |q_ij| <= r
+        found.append(normal_idx[pairs.astype(np.int64)].reshape(-1, 2))
+    if np.count_nonzero(huge) >= 2:
+        found.append(_identical_pairs(q, np.flatnonzero(huge)))
+    pairs = np.concatenate(found)
+    d = q[pairs[:, 0]] - q[pairs[:, 1]]
+    return pairs[np.hypot(d[:, 0], d[:, 1]) < r]
+
+
+_HUGE = 1e100
+
+
+def _identical_pairs(q: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """All pairs (i < j) among ``idx`` whose rows of ``q`` are identical."""
+    _, group = np.unique(q[idx], axis=0, return_inverse=True)
+    order = np.argsort(group, kind="stable")
+    sorted_idx, sorted_group = idx[order], group.ravel()[order]
+    a, b = np.triu_indices(sorted_idx.size, k=1)  # only reached for agents near 1e100 m
+    same = sorted_group[a] == sorted_group[b]
+    return np.stack([sorted_idx[a][same], sorted_idx[b][same]], axis=1).astype(np.int64)
+
+
+def _far_field(q: np.ndarray, q_tar: np.ndarray, p: LawParams) -> np.ndarray:
+    """Fallback for rows whose arithmetic overflowed (coordinates near the float64 limit).
+
+    At such distances the command is saturated along the direction to the target; the
+    difference is taken on inputs scaled by an exact power of two so it cannot overflow.
+    """
+    scale = 2.0**-600
+    d = q_tar[None, :] * scale - q * scale
+    norm = np.hypot(d[:, 0], d[:, 1])
+    ok = norm > 0
+    out = np.zeros_like(q)
+    out[ok] = p.v_max * d[ok] / norm[ok][:, None]
+    return out

@@ -1,0 +1,342 @@
+"""The Zenoh wire format: key space, payload schemas, encode and validated decode.
+
+Every part of the project publishes and subscribes through this module, so the keys and
+payloads are defined once. Payloads are JSON objects (readable by any Zenoh client, and by
+Foxglove once recorded), typed and validated with msgspec; each carries a schema version
+``v`` and is put with the Zenoh encoding ``application/json;swarm-guidance/<kind>/<v>``.
+The full reference is ``docs/wire-format.md``.
+
+Key space (``prefix`` defaults to ``swarm/{scenario name}``)::
+
+    {prefix}/state/{id}              UavState      adapter (bridge), per UAV
+    {prefix}/setpoint/{id}           Setpoint      daemon, per UAV
+    {prefix}/states/{source}         StateBatch    batched states (large swarms)
+    {prefix}/setpoints/{shard}       SetpointBatch batched setpoints of a shard
+    {prefix}/target                  Target        world, replay, or a target vehicle
+    {prefix}/obstacle/{name}         ObstacleState world or replay
+    {prefix}/status/{id}             VehicleStatus adapter: lifecycle phase
+    {prefix}/world                   WorldStatus   world: scenario clock
+    {prefix}/metrics/{part}/{name}   Metrics       any part
+    {prefix}/alive/uav/{id}          liveliness token of a vehicle link
+    {prefix}/alive/guidance/{shard}  liveliness token of a daemon shard
+
+Units: metres and m/s in the swarm frame (x north, y east, z down about the origin);
+times in seconds. ``t`` is the sender's wall clock (Unix time) when it sent the sample;
+staleness is judged by receivers on their own clock at receipt.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, TypeVar
+
+import msgspec
+
+__all__ = [
+    "WireError",
+    "UavState",
+    "Setpoint",
+    "StateBatch",
+    "SetpointBatch",
+    "Target",
+    "ObstacleState",
+    "VehicleStatus",
+    "WorldStatus",
+    "Metrics",
+    "Keys",
+    "encode",
+    "decode",
+    "encoding_of",
+    "MAX_POSITION_M",
+    "MAX_SPEED_MPS",
+]
+
+# Beyond these a payload is "absurd" and dropped: a sign of a unit or frame bug upstream.
+MAX_POSITION_M = 1.0e7  # m, about the Earth's diameter
+MAX_SPEED_MPS = 1.0e3  # m/s, Mach 3
+MAX_RADIUS_M = 1.0e6
+
+Id = Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]
+Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+
+
+class WireError(ValueError):
+    """A payload that fails decoding; ``reason`` is a short category for counters."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def _bounded(obj: msgspec.Struct, positions: tuple[str, ...], speeds: tuple[str, ...]) -> None:
+    for name in obj.__struct_fields__:
+        value = getattr(obj, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"non_finite: `{name}` is {value}")
+    for name in positions:
+        if abs(getattr(obj, name)) > MAX_POSITION_M:
+            raise ValueError(f"magnitude: `{name}` beyond {MAX_POSITION_M:g} m")
+    for name in speeds:
+        if abs(getattr(obj, name)) > MAX_SPEED_MPS:
+            raise ValueError(f"magnitude: `{name}` beyond {MAX_SPEED_MPS:g} m/s")
+
+
+class _Payload(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """Base of every payload: version and sender time (Unix s)."""
+
+    v: int = 1
+    t: float
+
+    KIND = ""
+    VERSION = 1
+
+    def __post_init__(self) -> None:
+        if self.v != self.VERSION:
+            raise ValueError(f"version: {self.KIND} v{self.v} is not understood (this build reads v{self.VERSION})")
+        if not math.isfinite(self.t):
+            raise ValueError(f"non_finite: `t` is {self.t}")
+
+
+class UavState(_Payload, kw_only=True):
+    """One UAV's state in the swarm frame (m, m/s; z down), from its adapter."""
+
+    KIND = "state"
+    id: Id
+    x: float
+    y: float
+    z: float = 0.0
+    vx: float
+    vy: float
+    vz: float = 0.0
+    mode: str = ""
+    armed: bool = False
+    rx_t: float | None = None  # when the adapter received the telemetry (Unix s)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, ("x", "y", "z"), ("vx", "vy", "vz"))
+
+
+class Setpoint(_Payload, kw_only=True):
+    """One UAV's planar velocity setpoint (m/s, swarm frame) from the daemon's tick ``t``.
+
+    branch: the law's branch ("tracking", "repelling"), or "hold" when the daemon commands
+    zero velocity for a reason (``reason``, e.g. "target stale").
+    input_age_s: age at the tick of the oldest input used (state, target, obstacles), s.
+    """
+
+    KIND = "setpoint"
+    id: Id
+    vx: float
+    vy: float
+    branch: Literal["tracking", "repelling", "hold"]
+    input_age_s: float = 0.0
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, (), ("vx", "vy", "input_age_s"))
+
+
+class Target(_Payload, kw_only=True):
+    """The target's position and velocity; ``st`` is the scenario clock, if there is one."""
+
+    KIND = "target"
+    x: float
+    y: float
+    vx: float
+    vy: float
+    st: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, ("x", "y"), ("vx", "vy"))
+
+
+class ObstacleState(_Payload, kw_only=True):
+    """A circular obstacle: centre, velocity and radius (m, m/s)."""
+
+    KIND = "obstacle"
+    name: Name
+    x: float
+    y: float
+    vx: float
+    vy: float
+    radius: Annotated[float, msgspec.Meta(ge=0)]
+    st: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, ("x", "y"), ("vx", "vy"))
+        if self.radius > MAX_RADIUS_M:
+            raise ValueError(f"magnitude: `radius` beyond {MAX_RADIUS_M:g} m")
+
+
+class _Columns(_Payload, kw_only=True):
+    ids: list[Id]
+
+    def _check_columns(self, names: tuple[str, ...], positions: tuple[str, ...], speeds: tuple[str, ...]) -> None:
+        n = len(self.ids)
+        for name in names:
+            col = getattr(self, name)
+            if len(col) != n:
+                raise ValueError(f"schema: column `{name}` has {len(col)} values for {n} ids")
+            if not all(math.isfinite(x) for x in col):
+                raise ValueError(f"non_finite: column `{name}`")
+            limit = MAX_POSITION_M if name in positions else MAX_SPEED_MPS if name in speeds else math.inf
+            if any(abs(x) > limit for x in col):
+                raise ValueError(f"magnitude: column `{name}` beyond {limit:g}")
+
+
+class StateBatch(_Columns, kw_only=True):
+    """Many UAV states in one message, as columns (same units as UavState)."""
+
+    KIND = "state-batch"
+    x: list[float]
+    y: list[float]
+    z: list[float]
+    vx: list[float]
+    vy: list[float]
+    vz: list[float]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_columns(("x", "y", "z", "vx", "vy", "vz"), ("x", "y", "z"), ("vx", "vy", "vz"))
+
+
+class SetpointBatch(_Columns, kw_only=True):
+    """A shard's setpoints in one message; branch per UAV is 0 tracking, 1 repelling, 2 hold."""
+
+    KIND = "setpoint-batch"
+    vx: list[float]
+    vy: list[float]
+    branch: list[Annotated[int, msgspec.Meta(ge=0, le=2)]]
+    input_age_s: list[float]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_columns(("vx", "vy", "input_age_s"), (), ("vx", "vy"))
+        if len(self.branch) != len(self.ids):
+            raise ValueError("schema: column `branch` length differs from `ids`")
+
+
+class VehicleStatus(_Payload, kw_only=True):
+    """An adapter's lifecycle phase for one vehicle (see docs/bridge.md)."""
+
+    KIND = "status"
+    id: Id
+    phase: str
+    detail: str = ""
+    mode: str = ""
+    armed: bool = False
+
+
+class WorldStatus(_Payload, kw_only=True):
+    """The world's clock: scenario time ``st`` (s), and whether it is running or held at 0."""
+
+    KIND = "world"
+    st: float
+    running: bool
+    duration_s: float
+
+
+class Metrics(_Payload, kw_only=True):
+    """Free-form numeric metrics of a part (counters, tick times in s)."""
+
+    KIND = "metrics"
+    part: str
+    values: dict[str, float | int | str | dict[str, int]]
+
+
+P = TypeVar("P", bound=_Payload)
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(payload: _Payload) -> bytes:
+    """JSON bytes of a payload."""
+    return _encoder.encode(payload)
+
+
+def encoding_of(kind: type[_Payload]) -> str:
+    """The Zenoh encoding string a payload type is put with."""
+    return f"application/json;swarm-guidance/{kind.KIND}/{kind.VERSION}"
+
+
+def decode(data: bytes | bytearray | memoryview, kind: type[P]) -> P:
+    """Decode and validate one payload; raise WireError with a reason for counters.
+
+    Reasons: ``encoding`` (not JSON), ``schema`` (missing or mistyped field), ``non_finite``,
+    ``magnitude``, ``version``.
+    """
+    dec = _decoders.get(kind)
+    if dec is None:
+        dec = _decoders[kind] = msgspec.json.Decoder(kind)
+    try:
+        return dec.decode(data)
+    except msgspec.ValidationError as exc:
+        text = str(exc)
+        for reason in ("non_finite", "magnitude", "version", "schema"):
+            if text.startswith(reason + ": "):
+                return _raise(reason, text[len(reason) + 2 :])
+        return _raise("schema", text)
+    except msgspec.DecodeError as exc:
+        return _raise("encoding", str(exc))
+
+
+def _raise(reason: str, detail: str):  # noqa: ANN202 - never returns
+    raise WireError(reason, detail)
+
+
+class Keys:
+    """The key expressions under one prefix."""
+
+    def __init__(self, prefix: str) -> None:
+        if not prefix or prefix.startswith("/") or prefix.endswith("/") or any(c in prefix for c in "*$#?"):
+            raise ValueError(f"Zenoh prefix {prefix!r}: expected key chunks like 'swarm/demo', no wildcards")
+        self.prefix = prefix
+
+    def state(self, uav_id: int | str) -> str:
+        return f"{self.prefix}/state/{uav_id}"
+
+    def setpoint(self, uav_id: int | str) -> str:
+        return f"{self.prefix}/setpoint/{uav_id}"
+
+    def state_batch(self, source: str) -> str:
+        return f"{self.prefix}/states/{source}"
+
+    def setpoint_batch(self, shard: str) -> str:
+        return f"{self.prefix}/setpoints/{shard}"
+
+    @property
+    def target(self) -> str:
+        return f"{self.prefix}/target"
+
+    def obstacle(self, name: str) -> str:
+        return f"{self.prefix}/obstacle/{name}"
+
+    def status(self, uav_id: int | str) -> str:
+        return f"{self.prefix}/status/{uav_id}"
+
+    @property
+    def world(self) -> str:
+        return f"{self.prefix}/world"
+
+    def metrics(self, part: str, name: str) -> str:
+        return f"{self.prefix}/metrics/{part}/{name}"
+
+    def alive_uav(self, uav_id: int | str) -> str:
+        return f"{self.prefix}/alive/uav/{uav_id}"
+
+    def alive_guidance(self, shard: str) -> str:
+        return f"{self.prefix}/alive/guidance/{shard}"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def last_chunk(self, key: str) -> str:
+        """The final chunk of a key (the id or name)."""
+        return str(key).rsplit("/", 1)[-1]
