@@ -18,6 +18,7 @@ derivation, the extension to several obstacles and every degenerate-input rule.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -148,9 +149,18 @@ def evaluate(
     target_vel: np.ndarray,
     obstacles: np.ndarray,
     params: LawParams = LawParams(),
+    *,
+    checked: bool = True,
 ) -> LawResult:
-    """Like :func:`setpoints`, plus each agent's branch and neighbour count (see LawResult)."""
-    q, q_tar, v_tar, obs = validate_inputs(positions, target_pos, target_vel, obstacles)
+    """Like :func:`setpoints`, plus each agent's branch and neighbour count (see LawResult).
+
+    ``checked=False`` skips input validation, for callers whose arrays are already
+    float64, finite and of the right shapes (the simulation loop); never for outside input.
+    """
+    if checked:
+        q, q_tar, v_tar, obs = validate_inputs(positions, target_pos, target_vel, obstacles)
+    else:
+        q, q_tar, v_tar, obs = positions, target_pos, target_vel, obstacles  # type: ignore[assignment]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         result = _evaluate(q, q_tar, v_tar, obs, params)
         bad = ~np.all(np.isfinite(result.setpoints), axis=1)
@@ -220,16 +230,31 @@ def _evaluate(q: np.ndarray, q_tar: np.ndarray, v_tar: np.ndarray, obs: np.ndarr
         setpoints=np.ascontiguousarray(u, dtype=np.float64),
         branch=repelling.astype(np.int8),
         neighbour_counts=counts.astype(np.int64),
-        obstacle_active=np.any(inside_band, axis=1) if obs.shape[0] else np.zeros(n, dtype=bool),
+        obstacle_active=np.any(inside_band, axis=1),
         saturated=saturated,
     )
+
+
+@functools.lru_cache(maxsize=64)
+def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every index pair i < j of n agents, cached (read-only arrays)."""
+    i, j = np.triu_indices(n, k=1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
 
 
 def _close_pairs(q: np.ndarray, r: float) -> np.ndarray:
     """Index pairs (i < j) with |q_i - q_j| < r strictly, shape (P, 2) int64."""
     empty = np.zeros((0, 2), dtype=np.int64)
-    if q.shape[0] < 2:
+    n = q.shape[0]
+    if n < 2:
         return empty
+    if n <= _DENSE_MAX and not np.any(np.abs(q) > _HUGE):
+        # Small swarms: all pairs at once is cheaper than building a tree.
+        i, j = upper_pairs(n)
+        d = q[i] - q[j]
+        close = np.hypot(d[:, 0], d[:, 1]) < r
+        return np.stack([i[close], j[close]], axis=1).astype(np.int64)
     # The KD-tree overflows on coordinates near the float64 limit. Out there the spacing
     # of floats is far above any r, so only identical points can be neighbours.
     huge = np.any(np.abs(q) > _HUGE, axis=1)
@@ -246,6 +271,7 @@ def _close_pairs(q: np.ndarray, r: float) -> np.ndarray:
 
 
 _HUGE = 1e100
+_DENSE_MAX = 48  # below this many agents the O(N^2) pair list beats a KD-tree
 
 
 def _identical_pairs(q: np.ndarray, idx: np.ndarray) -> np.ndarray:

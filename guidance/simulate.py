@@ -11,11 +11,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from guidance import law
-from guidance.motion import build_trajectory, world_state
+from guidance.motion import build_trajectory
 from guidance.scenario import Kinematics, Scenario
 
 __all__ = ["SimResult", "simulate", "step_kinematics"]
@@ -58,8 +59,13 @@ def step_kinematics(v: np.ndarray, u: np.ndarray, dt: float, k: Kinematics) -> n
 
 
 def _min_pair_distance(q: np.ndarray) -> float:
-    if q.shape[0] < 2:
+    n = q.shape[0]
+    if n < 2:
         return math.inf
+    if n <= 48:
+        i, j = law.upper_pairs(n)
+        d = q[i] - q[j]
+        return float(np.sqrt(np.min(d[:, 0] ** 2 + d[:, 1] ** 2)))
     from scipy.spatial import cKDTree
 
     d, _ = cKDTree(q).query(q, k=2)
@@ -75,10 +81,14 @@ def simulate(
     dt, duration = scenario.run.dt_s, scenario.run.duration_s
     steps = int(round(duration / dt))
     log_every = max(1, int(round(1.0 / (scenario.run.log_hz * dt))))
-    trajectories = (
-        build_trajectory(scenario.target, scenario),
-        [build_trajectory(o.motion, scenario) for o in scenario.obstacles],
-    )
+    # The world does not depend on the swarm: evaluate it for every step at once.
+    times = np.arange(steps + 1) * dt
+    target_traj = build_trajectory(scenario.target, scenario)
+    tp_all, tv_all = target_traj.at(times)
+    obs_all = np.zeros((steps + 1, len(scenario.obstacles), 5))
+    for k_obs, spec in enumerate(scenario.obstacles):
+        p_o, v_o = build_trajectory(spec.motion, scenario).at(times)
+        obs_all[:, k_obs] = np.column_stack([p_o, v_o, np.full(steps + 1, spec.radius_m)])
     q = scenario.initial_positions().copy()
     v = np.zeros_like(q)
     n, m = q.shape[0], len(scenario.obstacles)
@@ -97,9 +107,9 @@ def simulate(
     progress_every = max(1, steps // 100)
     k = 0
     for step in range(steps + 1):
-        t = step * dt
-        tp, tv, obs = world_state(scenario, t, trajectories)
-        res = law.evaluate(q, tp, tv, obs, params)
+        t = float(times[step])
+        tp, tv, obs = tp_all[step], tv_all[step], obs_all[step]
+        res = law.evaluate(q, tp, tv, obs, params, checked=False)
         # Extrema at every step, so a near miss between samples is not lost.
         min_sep = min(min_sep, _min_pair_distance(q))
         if m:
@@ -135,3 +145,37 @@ def simulate(
         min_clearance_m=min_clear,
         capture_time_s=capture,
     )
+
+
+def write_run_log(result: SimResult, scenario: Scenario, path: str | Path) -> Path:
+    """Write a simulated run as an MCAP run log, as the live recorder would have seen it.
+
+    Each sample becomes the Zenoh messages of that instant: the target, every obstacle,
+    every UAV's state and setpoint, stamped with the scenario time.
+    """
+    from guidance import wire
+    from guidance.law import BRANCH_NAMES
+    from guidance.runlog import RunLogWriter
+
+    keys = wire.Keys(scenario.prefix)
+    meta = {"source": "simulate", "scenario": scenario.name, "scenario_path": scenario.path,
+            "scenario_toml": Path(scenario.path).read_text() if scenario.path else "",
+            "count": str(len(result.ids))}
+    state_keys = [keys.state(i) for i in result.ids]
+    setpoint_keys = [keys.setpoint(i) for i in result.ids]
+    obstacle_keys = [keys.obstacle(name) for name in result.obstacle_names]
+    with RunLogWriter(path, scenario.prefix, meta, flush_s=0) as w:
+        for k, t in enumerate(result.t.tolist()):
+            tx, ty, tvx, tvy = result.target[k].tolist()
+            w.write_payload(keys.target, wire.Target(t=t, st=t, x=tx, y=ty, vx=tvx, vy=tvy), t)
+            for key, name, row in zip(obstacle_keys, result.obstacle_names, result.obstacles[k].tolist()):
+                w.write_payload(key, wire.ObstacleState(t=t, st=t, name=name, x=row[0], y=row[1], vx=row[2],
+                                                        vy=row[3], radius=row[4]), t)
+            pos, vel, sp = result.positions[k].tolist(), result.velocities[k].tolist(), result.setpoints[k].tolist()
+            br = result.branch[k].tolist()
+            for j, uid in enumerate(result.ids):
+                w.write_payload(state_keys[j], wire.UavState(t=t, id=uid, x=pos[j][0], y=pos[j][1], vx=vel[j][0],
+                                                             vy=vel[j][1], mode="SIM", armed=True), t)
+                w.write_payload(setpoint_keys[j], wire.Setpoint(t=t, id=uid, vx=sp[j][0], vy=sp[j][1],
+                                                                branch=BRANCH_NAMES[br[j]]), t)
+    return Path(path)
