@@ -1,0 +1,667 @@
+"""The guidance daemon: live Zenoh inputs in, the law at a fixed rate, setpoints out.
+
+``swarm-guidance daemon SCENARIO [--uavs 1-50,60] [--shard NAME] [--batch]``
+
+One tick reads top to bottom:
+
+1. drain the inputs (decode the newest sample of every key, drop the malformed);
+2. judge each input's age on this daemon's clock, at receipt (``[guidance]`` timeouts);
+3. run :func:`guidance.law.evaluate` over every usable UAV, the shard's and the others
+   (neighbours matter wherever they are guided from);
+4. publish a :class:`wire.Setpoint` for each of the shard's UAVs (or one
+   :class:`wire.SetpointBatch`), stamped with the tick time and the inputs' age.
+
+The daemon keeps nothing a restart would need: everything it uses is the latest sample
+on the network. The choices for stale inputs and shard claims are in ``docs/daemon.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import random
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+import zenoh
+
+from guidance import law, wire
+from guidance.ingest import Inputs
+from guidance.scenario import Scenario, load_scenario
+from guidance.zenoh_session import add_zenoh_arguments, config_from_args
+
+__all__ = [
+    "GuidanceDaemon",
+    "TickResult",
+    "ClaimConflict",
+    "ShardClaim",
+    "parse_uav_spec",
+    "format_uav_spec",
+    "claim_key",
+    "register",
+    "run_daemon",
+    "main",
+    "HOLD",
+    "EXIT_CLAIM_CONFLICT",
+]
+
+log = logging.getLogger("guidance.daemon")
+
+HOLD = 2  # branch code of a zero-velocity setpoint in a SetpointBatch (0, 1 are the law's)
+BRANCH_TEXT = ("tracking", "repelling", "hold")
+EXIT_CLAIM_CONFLICT = 3
+EXIT_ZENOH = 4
+
+
+# ----------------------------------------------------------------------------- shards
+def parse_uav_spec(spec: str) -> list[int]:
+    """UAV ids from ``"1-50,60"``: comma-separated ids and inclusive ranges, sorted, unique."""
+    ids: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            raise ValueError(f"--uavs {spec!r}: empty item")
+        lo_text, dash, hi_text = part.partition("-")
+        try:
+            lo = int(lo_text)
+            hi = int(hi_text) if dash else lo
+        except ValueError:
+            raise ValueError(f"--uavs {spec!r}: {part!r} is not an id or a range like 1-50") from None
+        if lo < 0 or hi < lo or hi > 2**31 - 1:
+            raise ValueError(f"--uavs {spec!r}: {part!r} is not a range of ids >= 0, low to high")
+        if hi - lo > 1_000_000:
+            raise ValueError(f"--uavs {spec!r}: {part!r} spans more than a million ids")
+        ids.update(range(lo, hi + 1))
+    return sorted(ids)
+
+
+def format_uav_spec(ids: Iterable[int]) -> str:
+    """The compact spec of a set of ids: ``[1, 2, 3, 7]`` gives ``"1-3,7"``."""
+    out: list[str] = []
+    run: list[int] = []
+    for i in sorted(set(ids)):
+        if run and i == run[-1] + 1:
+            run.append(i)
+            continue
+        if run:
+            out.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+        run = [i]
+    if run:
+        out.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+    return ",".join(out)
+
+
+def claim_key(keys: wire.Keys, shard: str) -> str:
+    """Where a shard answers queries for its claim (see docs/daemon.md)."""
+    return f"{keys.prefix}/claim/guidance/{shard}"
+
+
+class ShardClaim(msgspec.Struct, kw_only=True):
+    """What a running shard answers on ``{prefix}/claim/guidance/{shard}``.
+
+    uavs: the claimed UAV ids as a spec (``"1-50,60"``), or ``"all"``.
+    started: its start time (Unix s); nonce: breaks ties between simultaneous starts.
+    """
+
+    shard: str
+    uavs: str
+    started: float
+    nonce: int
+    pid: int = 0
+
+
+class ClaimConflict(RuntimeError):
+    """Another running shard already guides some of this shard's UAVs."""
+
+
+def _overlap(mine: set[int] | None, theirs: str) -> str:
+    """A description of the UAVs two claims share ('' when they share none)."""
+    if mine is None or theirs == "all":
+        return "all UAVs" if mine is None and theirs == "all" else (
+            "every UAV (it claims all)" if theirs == "all" else "every UAV it guides (this daemon claims all)")
+    try:
+        common = mine.intersection(parse_uav_spec(theirs))
+    except ValueError:
+        return ""
+    return f"UAVs {format_uav_spec(common)}" if common else ""
+
+
+# ----------------------------------------------------------------------------- the tick
+@dataclass
+class TickResult:
+    """What one tick computed for the shard's UAVs (K of them).
+
+    ids:         (K,) UAV ids that got a setpoint, ascending.
+    setpoints:   (K, 2) commanded velocity (m/s, swarm frame).
+    branch:      (K,) int8: 0 tracking, 1 repelling, 2 hold.
+    input_age_s: (K,) age at the tick of the oldest input used for that UAV (s).
+    reason:      why the setpoints are "hold" ('' when the law ran).
+    t:           the tick's wall time (Unix s), the setpoints' ``t``.
+    now:         the tick's time on the receiver's clock (s).
+    positions:   (L, 2) the positions the law was given, for ``law_ids`` (all usable UAVs).
+    law_ids:     (L,) ids of the UAVs in the computation.
+    target:      (4,) x, y, vx, vy given to the law (None on hold).
+    obstacles:   (M, 5) rows given to the law.
+    """
+
+    ids: np.ndarray
+    setpoints: np.ndarray
+    branch: np.ndarray
+    input_age_s: np.ndarray
+    reason: str
+    t: float
+    now: float
+    positions: np.ndarray
+    law_ids: np.ndarray
+    target: np.ndarray | None
+    obstacles: np.ndarray
+    extrapolated_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+class GuidanceDaemon:
+    """The daemon's work on one open Zenoh session, usable in-process.
+
+    scenario: law gains, ``[guidance]`` timeouts, ``[rates]`` and the key prefix.
+    session:  an open ``zenoh.Session``; the caller owns it (closes it).
+    uav_ids:  the shard's UAVs; None means every UAV heard of (the shard "all").
+    shard:    the shard's name (liveliness ``{prefix}/alive/guidance/{shard}``); defaults
+              to "all" or the spec of ``uav_ids``.
+    publish:  "keys" (``setpoint/{id}``), "batch" (``setpoints/{shard}``) or "both".
+    clock:    receiver's clock (s) for receipt and staleness; wall_clock stamps ``t``.
+    claim_timeout_s: how long :meth:`start` waits for other shards to answer.
+
+    Call :meth:`start` (declares everything, refuses a duplicate claim by raising
+    :class:`ClaimConflict`), then :meth:`tick_once` or :meth:`run`, then :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        uav_ids: Iterable[int] | None = None,
+        shard: str | None = None,
+        publish: str = "keys",
+        rate_hz: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+        metrics_period_s: float = 1.0,
+        claim_timeout_s: float = 1.0,
+    ) -> None:
+        if publish not in ("keys", "batch", "both"):
+            raise ValueError(f"publish: expected 'keys', 'batch' or 'both', got {publish!r}")
+        self.scenario = scenario
+        self.session = session
+        self.keys = wire.Keys(scenario.prefix)
+        self.uav_ids: set[int] | None = None if uav_ids is None else set(int(i) for i in uav_ids)
+        if self.uav_ids is not None and not self.uav_ids:
+            raise ValueError("uav_ids: an empty shard guides nothing")
+        self.spec = "all" if self.uav_ids is None else format_uav_spec(self.uav_ids)
+        self.shard = shard or (self.spec if len(self.spec) <= 64 else f"shard-{min(self.uav_ids)}-{max(self.uav_ids)}")  # type: ignore[arg-type]
+        wire.Keys(f"{scenario.prefix}/{self.shard}")  # rejects wildcards in a shard name
+        if "/" in self.shard:
+            raise ValueError(f"shard {self.shard!r}: one key chunk, no '/'")
+        self.publish = publish
+        self.period = 1.0 / float(rate_hz or scenario.rates.guidance_hz)
+        self.clock = clock
+        self.wall_clock = wall_clock
+        self.metrics_period_s = metrics_period_s
+        self.claim_timeout_s = claim_timeout_s
+        g = scenario.guidance
+        self.stale_s = g.stale_s
+        self.target_stale_s = g.target_stale_s
+        self.obstacle_stale_s = g.obstacle_stale_s
+        self.obstacle_expiry_s = g.obstacle_expiry_s
+        self.params = scenario.law_params
+
+        self.inputs = Inputs(self.keys, clock)
+        self.claim = ShardClaim(shard=self.shard, uavs=self.spec, started=wall_clock(),
+                                nonce=random.getrandbits(62), pid=os.getpid())
+        self.alive_uavs: set[str] = set()  # last key chunks of present alive/uav tokens
+        self._handles: list[object] = []
+        self._publishers: dict[int, zenoh.Publisher] = {}
+        self._batch_pub: zenoh.Publisher | None = None
+        self._metrics_pub: zenoh.Publisher | None = None
+        self._started = False
+        self._closed = False
+
+        # what the last tick saw, to log transitions once
+        self._extrapolating: set[int] = set()
+        self._dropped_uavs: set[int] = set()
+        self._expired_obstacles: set[str] = set()
+        self._hold_reason = ""
+        # counters
+        self.ticks = 0
+        self.overruns = 0
+        self.missed_ticks = 0
+        self.branch_counts: Counter[str] = Counter()
+        self.setpoints_published = 0
+        self._tick_times: deque[float] = deque(maxlen=4096)
+        self._window_tick_times: list[float] = []
+        self._last_metrics = -math.inf
+        self.last_result: TickResult | None = None
+        self.last_counts = {"live": 0, "stale": 0, "dropped": 0, "own": 0}
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Check the claim, then declare subscribers, token, queryable and publishers."""
+        if self._started:
+            return
+        s, k = self.session, self.keys
+        # The claim queryable goes first, so that a shard starting at the same moment sees us.
+        self._handles.append(s.declare_queryable(claim_key(k, self.shard), self._on_claim_query))
+        self._check_claims()
+        lv = s.liveliness()
+        # A callback, not the default 256-slot FIFO: more than 256 tokens would hang it.
+        self._handles.append(lv.declare_subscriber(k.alive_uav("*"), self._on_uav_liveliness, history=True))
+        self._handles.append(s.declare_subscriber(k.state("*"), self.inputs.on_state))
+        self._handles.append(s.declare_subscriber(k.state_batch("*"), self.inputs.on_batch))
+        self._handles.append(s.declare_subscriber(k.target, self.inputs.on_target))
+        self._handles.append(s.declare_subscriber(k.obstacle("*"), self.inputs.on_obstacle))
+        block = zenoh.CongestionControl.BLOCK  # DROP, the default, loses samples silently
+        if self.publish in ("batch", "both"):
+            self._batch_pub = s.declare_publisher(
+                k.setpoint_batch(self.shard), encoding=wire.encoding_of(wire.SetpointBatch), congestion_control=block)
+        if self.uav_ids is not None and self.publish in ("keys", "both"):
+            for uav in sorted(self.uav_ids):
+                self._publisher(uav)
+        self._metrics_pub = s.declare_publisher(k.metrics("guidance", self.shard), encoding=wire.encoding_of(wire.Metrics))
+        self._handles.append(lv.declare_token(k.alive_guidance(self.shard)))
+        self._started = True
+        log.info("guidance shard %r started: UAVs %s, %.1f Hz, publishing %s under %s",
+                 self.shard, self.spec, 1.0 / self.period, self.publish, k.prefix)
+
+    def close(self) -> None:
+        """Undeclare everything this daemon declared (the session stays open)."""
+        if self._closed:
+            return
+        self._closed = True
+        for h in reversed(self._handles):
+            _undeclare(h)
+        for p in list(self._publishers.values()) + [self._batch_pub, self._metrics_pub]:
+            if p is not None:
+                _undeclare(p)
+        self._handles.clear()
+        self._publishers.clear()
+
+    def __enter__(self) -> "GuidanceDaemon":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ claims
+    def _on_claim_query(self, query: zenoh.Query) -> None:
+        query.reply(claim_key(self.keys, self.shard), msgspec.json.encode(self.claim), encoding="application/json")
+
+    def other_claims(self, timeout_s: float | None = None) -> list[ShardClaim]:
+        """The claims of every other shard that answers within ``timeout_s``."""
+        out = []
+        replies = self.session.get(claim_key(self.keys, "*"), timeout=timeout_s or self.claim_timeout_s)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                c = msgspec.json.decode(reply.ok.payload.to_bytes(), type=ShardClaim)
+            except msgspec.MsgspecError:
+                log.warning("ignored a malformed shard claim on %s", reply.ok.key_expr)
+                continue
+            if c.nonce != self.claim.nonce:
+                out.append(c)
+        return out
+
+    def _check_claims(self) -> None:
+        for other in self.other_claims():
+            shared = "the shard name" if other.shard == self.shard else _overlap(self.uav_ids, other.uavs)
+            if not shared:
+                continue
+            # The later start refuses; the earlier one keeps guiding.
+            if (other.started, other.nonce) < (self.claim.started, self.claim.nonce):
+                raise ClaimConflict(
+                    f"shard {self.shard!r} (UAVs {self.spec}) overlaps shard {other.shard!r} (UAVs {other.uavs}, "
+                    f"pid {other.pid}, running since {time.strftime('%H:%M:%S', time.localtime(other.started))}) "
+                    f"on {shared}; two daemons must not guide the same UAV. Stop that one, or pick disjoint --uavs.")
+            log.warning("shard %r (UAVs %s) started just after this one and overlaps it on %s; it will refuse",
+                        other.shard, other.uavs, shared)
+
+    # ------------------------------------------------------------------ liveliness
+    def _on_uav_liveliness(self, sample: zenoh.Sample) -> None:
+        uav = self.keys.last_chunk(str(sample.key_expr))
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive_uavs.add(uav)
+        else:
+            self.alive_uavs.discard(uav)
+
+    def _liveliness_text(self, uav: int) -> str:
+        if str(uav) in self.alive_uavs:
+            return f"its link token {self.keys.alive_uav(uav)} is still present (link up, telemetry stopped?)"
+        return f"its link token {self.keys.alive_uav(uav)} is absent (link or bridge gone)"
+
+    # ------------------------------------------------------------------ one tick
+    def _publisher(self, uav: int) -> zenoh.Publisher:
+        p = self._publishers.get(uav)
+        if p is None:
+            p = self._publishers[uav] = self.session.declare_publisher(
+                self.keys.setpoint(uav), encoding=wire.encoding_of(wire.Setpoint),
+                congestion_control=zenoh.CongestionControl.BLOCK)
+        return p
+
+    def compute(self, now: float | None = None, t: float | None = None) -> TickResult:
+        """Drain the inputs and compute the shard's setpoints at ``now`` (receiver's clock)."""
+        now = self.clock() if now is None else now
+        t = self.wall_clock() if t is None else t
+        self.inputs.drain()
+        st = self.inputs.states
+
+        # --- UAV states: fresh as received; stale dead-reckoned q + v*age; then dropped
+        age = now - st.rx
+        fresh = age <= self.stale_s
+        extrap = ~fresh & (age <= 2.0 * self.stale_s)
+        usable = fresh | extrap
+        q = st.pos.copy()
+        q[extrap] += st.vel[extrap] * age[extrap, None]  # q(now) = q_rx + v_rx (now - t_rx)
+        self._log_state_transitions(st.ids, age, extrap, usable)
+
+        law_ids = st.ids[usable]
+        q_law = q[usable]
+        age_law = age[usable]
+        own = np.ones(law_ids.shape[0], dtype=bool) if self.uav_ids is None else np.isin(
+            law_ids, np.fromiter(self.uav_ids, dtype=np.int64, count=len(self.uav_ids)))
+        self.last_counts = {"live": int(np.count_nonzero(fresh)), "stale": int(np.count_nonzero(extrap)),
+                            "dropped": int(np.count_nonzero(~usable)), "own": int(np.count_nonzero(own))}
+
+        # --- obstacles: fresh as received; stale dead-reckoned; removed after the expiry
+        obs_rows, obs_age = self._obstacles(now)
+
+        # --- target: fresh as received; stale or absent means hold
+        tgt = self.inputs.target
+        reason = ""
+        if tgt is None:
+            reason = "no target received yet"
+        elif now - tgt.rx > self.target_stale_s:
+            reason = f"target stale: last sample {now - tgt.rx:.2f} s ago (> target_stale_s {self.target_stale_s:g} s)"
+        order = np.argsort(law_ids[own], kind="stable")
+        ids_out = law_ids[own][order]
+        k = ids_out.shape[0]
+        if reason or k == 0:
+            self._log_hold(reason)
+            setpoints = np.zeros((k, 2))
+            branch = np.full(k, HOLD if reason else law.TRACKING, dtype=np.int8)
+            input_age = age_law[own][order]
+            target_row = None
+        else:
+            self._log_hold("")
+            target_row = np.array([tgt.payload.x, tgt.payload.y, tgt.payload.vx, tgt.payload.vy])
+            res = law.evaluate(q_law, target_row[0:2], target_row[2:4], obs_rows, self.params)
+            setpoints = res.setpoints[own][order]
+            branch = res.branch[own][order]
+            # oldest input the UAV's own setpoint used: its state, the target, the obstacles
+            oldest_world = max([now - tgt.rx, *obs_age])
+            input_age = np.maximum(age_law[own][order], oldest_world)
+        return TickResult(ids=ids_out, setpoints=setpoints, branch=branch,
+                          input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
+                          positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
+                          extrapolated_ids=st.ids[extrap])
+
+    def _obstacles(self, now: float) -> tuple[np.ndarray, list[float]]:
+        rows, ages = [], []
+        for name, latest in list(self.inputs.obstacles.items()):
+            a = now - latest.rx
+            if a > self.obstacle_expiry_s:
+                self.inputs.forget_obstacle(name)
+                self._expired_obstacles.add(name)
+                log.warning("obstacle %r: silent for %.2f s (> obstacle_expiry_s %g s): removed from the computation",
+                            name, a, self.obstacle_expiry_s)
+                continue
+            if name in self._expired_obstacles:
+                self._expired_obstacles.discard(name)
+                log.info("obstacle %r: heard again", name)
+            o = latest.payload
+            x, y = o.x, o.y
+            if a > self.obstacle_stale_s:
+                x, y = x + o.vx * a, y + o.vy * a  # dead reckoning from its last velocity
+            rows.append((x, y, o.vx, o.vy, o.radius))
+            ages.append(a)
+        return np.array(rows, dtype=np.float64).reshape(-1, 5), ages
+
+    def _log_state_transitions(self, ids: np.ndarray, age: np.ndarray, extrap: np.ndarray, usable: np.ndarray) -> None:
+        extrap_now = set(ids[extrap].tolist())
+        dropped_now = set(ids[~usable].tolist())
+        by_id = dict(zip(ids.tolist(), age.tolist()))
+        for uav in sorted(extrap_now - self._extrapolating - self._dropped_uavs):
+            log.warning("UAV %d: state %.2f s old (> stale_s %g s): extrapolating from its last velocity",
+                        uav, by_id[uav], self.stale_s)
+        for uav in sorted(dropped_now - self._dropped_uavs):
+            log.error("UAV %d: no state for %.2f s (> 2 x stale_s): DROPPED from the computation, so its "
+                      "neighbours no longer avoid it; %s", uav, by_id[uav], self._liveliness_text(uav))
+        for uav in sorted((self._extrapolating | self._dropped_uavs) - extrap_now - dropped_now):
+            log.info("UAV %d: fresh state again", uav)
+        self._extrapolating, self._dropped_uavs = extrap_now, dropped_now
+
+    def _log_hold(self, reason: str) -> None:
+        if reason and not self._hold_reason:
+            log.warning("holding every UAV at zero velocity: %s", reason)
+        elif not reason and self._hold_reason:
+            log.info("target fresh again: guidance resumed")
+        self._hold_reason = reason
+
+    def publish_result(self, r: TickResult) -> None:
+        """Put the tick's setpoints on the per-UAV keys and/or the shard's batch key."""
+        if self.publish in ("keys", "both"):
+            encode, Setpoint = wire.encode, wire.Setpoint
+            for uav, (vx, vy), b, a in zip(r.ids.tolist(), r.setpoints.tolist(), r.branch.tolist(), r.input_age_s.tolist()):
+                sp = Setpoint(t=r.t, id=uav, vx=vx, vy=vy, branch=BRANCH_TEXT[b], input_age_s=a,
+                              reason=r.reason if b == HOLD else "")
+                self._publisher(uav).put(encode(sp))
+        if self._batch_pub is not None:
+            batch = wire.SetpointBatch(t=r.t, ids=r.ids.tolist(), vx=r.setpoints[:, 0].tolist(),
+                                       vy=r.setpoints[:, 1].tolist(), branch=r.branch.tolist(),
+                                       input_age_s=r.input_age_s.tolist())
+            self._batch_pub.put(wire.encode(batch))
+        self.setpoints_published += r.ids.shape[0]
+
+    def tick_once(self, now: float | None = None, t: float | None = None) -> TickResult:
+        """One tick: compute at ``now`` (default: the clock), publish, count; return what it did."""
+        t0 = time.perf_counter()
+        r = self.compute(now, t)
+        self.publish_result(r)
+        dt = time.perf_counter() - t0
+        self.ticks += 1
+        self._tick_times.append(dt)
+        self._window_tick_times.append(dt)
+        codes = np.bincount(r.branch.astype(np.int64), minlength=3)
+        for name, c in zip(BRANCH_TEXT, codes.tolist()):
+            self.branch_counts[name] += c
+        self.last_result = r
+        return r
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Tick at the fixed rate until ``stop`` is set (or ``duration_s`` passes).
+
+        Drift-free: tick k is due at start + k * period, whatever the previous ticks took.
+        A tick that ends after the next one was due is an overrun; the slots it covered are
+        skipped (counted in ``missed_ticks``), never run in a burst.
+        """
+        start = self.clock()
+        k = 0
+        end = math.inf if duration_s is None else start + duration_s
+        while not stop.is_set():
+            due = start + k * self.period
+            if due >= end:
+                break
+            wait = due - self.clock()
+            if wait > 0 and stop.wait(wait):
+                break
+            self.tick_once()
+            k += 1
+            done = self.clock()
+            if done > start + k * self.period:
+                self.overruns += 1
+                behind = int((done - start) / self.period) + 1
+                self.missed_ticks += behind - k
+                k = behind
+            if done - self._last_metrics >= self.metrics_period_s:
+                self.publish_metrics(done)
+
+    # ------------------------------------------------------------------ metrics
+    def metrics(self) -> dict[str, object]:
+        """Counters and the tick-time percentiles since the last report (s)."""
+        window = np.asarray(self._window_tick_times or list(self._tick_times) or [0.0])
+        inp = self.inputs
+        c = self.last_counts
+        return {
+            "shard": self.shard,
+            "uavs": self.spec,
+            "ticks": self.ticks,
+            "tick_p50_s": float(np.percentile(window, 50)),
+            "tick_p99_s": float(np.percentile(window, 99)),
+            "tick_max_s": float(window.max()),
+            "overruns": self.overruns,
+            "missed_ticks": self.missed_ticks,
+            "received": dict(inp.received),
+            "dropped": dict(inp.dropped),
+            "superseded": inp.superseded,
+            "uavs_live": c["live"],
+            "uavs_stale": c["stale"],
+            "uavs_dropped": c["dropped"],
+            "uavs_guided": c["own"],
+            "branches": dict(self.branch_counts),
+            "setpoints_published": self.setpoints_published,
+            "obstacles": len(inp.obstacles),
+            "hold_reason": self._hold_reason,
+        }
+
+    def publish_metrics(self, now: float | None = None) -> dict[str, object]:
+        values = self.metrics()
+        self._window_tick_times = []
+        self._last_metrics = self.clock() if now is None else now
+        if self._metrics_pub is not None:
+            self._metrics_pub.put(wire.encode(wire.Metrics(t=self.wall_clock(), part="guidance", values=values)))  # type: ignore[arg-type]
+        log.info("tick p50 %.2f ms p99 %.2f ms, overruns %d | UAVs live %d stale %d dropped %d guided %d | "
+                 "received %s dropped %s superseded %d | branches %s",
+                 values["tick_p50_s"] * 1e3, values["tick_p99_s"] * 1e3, values["overruns"], values["uavs_live"],
+                 values["uavs_stale"], values["uavs_dropped"], values["uavs_guided"], values["received"],
+                 values["dropped"], values["superseded"], values["branches"])
+        return values
+
+
+def _undeclare(handle: object) -> None:
+    undeclare = getattr(handle, "undeclare", None)
+    if undeclare is None:
+        return
+    try:
+        undeclare()
+    except zenoh.ZError as exc:  # already gone with a closed session
+        log.debug("undeclare: %s", exc)
+
+
+# ----------------------------------------------------------------------------- command
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "daemon", help="run the guidance daemon over Zenoh",
+        description="Subscribe to UAV states, the target and obstacles over Zenoh; publish every guided "
+                    "UAV's velocity setpoint at a fixed rate. See docs/daemon.md.")
+    add_daemon_arguments(p)
+    p.set_defaults(func=run_daemon)
+
+
+def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario name or TOML file (law gains, [guidance] timeouts, [rates], prefix)")
+    p.add_argument("--uavs", metavar="SPEC", help="this shard's UAV ids, e.g. 1-50,60 (default: every UAV heard)")
+    p.add_argument("--shard", metavar="NAME", help="shard name (default: 'all', or the --uavs spec)")
+    p.add_argument("--batch", action="store_true", help="publish one SetpointBatch per tick on setpoints/{shard} "
+                                                       "instead of per-UAV keys (same as --publish batch)")
+    p.add_argument("--publish", choices=["keys", "batch", "both"], help="where setpoints go (default: keys)")
+    p.add_argument("--rate", type=float, metavar="HZ", help="tick rate (default: the scenario's rates.guidance_hz)")
+    p.add_argument("--count", type=int, metavar="N", help="override the scenario's swarm size")
+    p.add_argument("--metrics-period", type=float, default=1.0, metavar="S", help="metrics report period (default 1 s)")
+    p.add_argument("--claim-timeout", type=float, default=1.0, metavar="S",
+                   help="how long to wait for other shards' claims at start (default 1 s)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    add_zenoh_arguments(p)
+
+
+def run_daemon(args: argparse.Namespace) -> int:
+    """The ``daemon`` command: exit 0 on a signal or the end of --duration."""
+    scenario = load_scenario(args.scenario, count=args.count)
+    try:
+        uav_ids = parse_uav_spec(args.uavs) if args.uavs else None
+    except ValueError as exc:
+        print(f"swarm-guidance daemon: {exc}", file=sys.stderr)
+        return 2
+    publish = args.publish or ("batch" if args.batch else "keys")
+    if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
+        print(f"swarm-guidance daemon: --rate {args.rate}: expected a positive rate", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            cfg = config_from_args(args, scenario)
+            session = zenoh.open(cfg)
+        except zenoh.ZError as exc:
+            print(f"swarm-guidance daemon: cannot open the Zenoh session: {exc}", file=sys.stderr)
+            return EXIT_ZENOH
+        try:
+            daemon = GuidanceDaemon(scenario, session, uav_ids=uav_ids, shard=args.shard, publish=publish,
+                                    rate_hz=args.rate, metrics_period_s=args.metrics_period,
+                                    claim_timeout_s=args.claim_timeout)
+            try:
+                daemon.start()
+            except ClaimConflict as exc:
+                print(f"swarm-guidance daemon: refused: {exc}", file=sys.stderr)
+                log.error("refused: %s", exc)
+                return EXIT_CLAIM_CONFLICT
+            try:
+                if not stop.is_set():
+                    daemon.run(stop, duration_s=args.duration)
+                daemon.publish_metrics()
+            finally:
+                daemon.close()
+        except ValueError as exc:
+            print(f"swarm-guidance daemon: {exc}", file=sys.stderr)
+            return 2
+        finally:
+            session.close()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    log.info("stopped cleanly")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m guidance.daemon``: the same command without the other subcommands."""
+    from guidance.cli import setup_logging
+    from guidance.scenario import ScenarioError
+
+    parser = argparse.ArgumentParser(prog="swarm-guidance daemon")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("-q", "--quiet", action="store_true")
+    add_daemon_arguments(parser)
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose, args.quiet)
+    try:
+        return run_daemon(args)
+    except ScenarioError as exc:
+        print(f"swarm-guidance daemon: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
