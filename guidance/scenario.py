@@ -247,11 +247,19 @@ class Origin(_Section):
 
 
 class VehicleEntry(_Section):
-    """A vehicle listed by hand: its UAV id, MAVLink URL and autopilot flavour."""
+    """A vehicle listed by hand: its UAV id, MAVLink URL and autopilot flavour.
+
+    The optional keys override, for this vehicle only, the bridge's back end, the
+    vehicle's MAVLink system id (default: the first autopilot heard on the link) and the
+    signing key (hex, 64 characters; default ``vehicles.signing_key``).
+    """
 
     id: int
     url: str | None = None
     autopilot: Literal["px4", "ardupilot"] | None = None
+    backend: Literal["pymavlink", "mavsdk"] | None = None
+    sysid: Annotated[int, msgspec.Meta(ge=1, le=255)] | None = None
+    signing_key: str | None = None
 
 
 class Vehicles(_Section):
@@ -272,6 +280,7 @@ class Guidance(_Section):
     stale_s: Positive = 0.5  # a UAV state older than this is extrapolated, then dropped
     target_stale_s: Positive = 1.0  # a target older than this means zero-velocity setpoints
     obstacle_expiry_s: Positive = 2.0  # a silent obstacle is extrapolated until this, then removed
+    obstacle_stale_s: Positive = 0.5  # an obstacle sample older than this is dead-reckoned (docs/daemon.md)
 
 
 class Bridge(_Section):
@@ -283,6 +292,18 @@ class Bridge(_Section):
     end_action: Literal["hold", "land", "return"] = "land"
     backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
     takeoff_timeout_s: Positive = 30.0
+    connect_timeout_s: Positive = 60.0  # no heartbeat this long after start: error
+    position_timeout_s: Positive = 30.0  # heartbeat but no GLOBAL_POSITION_INT this long: error
+    link_timeout_s: Positive = 3.0  # no heartbeat this long: link_lost (token dropped, state stops)
+    command_timeout_s: Positive = 3.0  # a mode or arm change not seen in the heartbeat this long: retry
+    command_attempts: PositiveInt = 3  # bounded retries of arm, takeoff and mode changes
+    pre_offboard_s: Positive = 1.0  # setpoints streamed before the switch to OFFBOARD/GUIDED
+    stop_hover_s: NonNegative = 1.0  # on SIGINT/SIGTERM: hover this long before end_action
+    stop_timeout_s: Positive = 30.0  # on stop: wait this long for acknowledgements (and touchdown for land)
+    altitude_kp: Positive = 1.0  # altitude hold: vz = -kp (target - altitude), 1/s
+    vz_max_mps: Positive = 1.0  # altitude hold's vertical speed limit
+    takeoff_tolerance_m: Positive = 0.5  # take-off done within this of the take-off altitude
+    max_restarts: Annotated[int, msgspec.Meta(ge=0)] = 3  # lifecycle restarts after a reboot or unexpected disarm
 
 
 class Sitl(_Section):
@@ -507,3 +528,6 @@ def _check_cross_fields(sc: Scenario) -> None:
         raise ScenarioError(f"{where}: vehicles.entries.id: duplicate ids")
     if sc.vehicles.signing_key is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", sc.vehicles.signing_key):
         raise ScenarioError(f"{where}: vehicles.signing_key: expected 64 hex characters (32 bytes)")
+    for v in sc.vehicles.entries:
+        if v.signing_key is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", v.signing_key):
+            raise ScenarioError(f"{where}: vehicles.entries.signing_key: expected 64 hex characters (32 bytes)")
