@@ -518,6 +518,7 @@ class GuidanceDaemon:
         """Counters and the tick-time percentiles since the last report (s)."""
         window = np.asarray(self._window_tick_times or list(self._tick_times) or [0.0])
         inp = self.inputs
+        counters = inp.counters()
         c = self.last_counts
         return {
             "shard": self.shard,
@@ -528,9 +529,9 @@ class GuidanceDaemon:
             "tick_max_s": float(window.max()),
             "overruns": self.overruns,
             "missed_ticks": self.missed_ticks,
-            "received": dict(inp.received),
-            "dropped": dict(inp.dropped),
-            "superseded": inp.superseded,
+            "received": counters["received"],
+            "dropped": counters["dropped"],
+            "superseded": counters["superseded"],
             "uavs_live": c["live"],
             "uavs_stale": c["stale"],
             "uavs_dropped": c["dropped"],

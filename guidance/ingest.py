@@ -18,6 +18,7 @@ nothing. Staleness is judged on the receipt time, never on the sender's ``t``.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -135,18 +136,23 @@ class Inputs:
         self.superseded = 0  # overwritten before the tick read them
         self.decoded = 0
         self._pending: dict[tuple[str, str], tuple[bytes, float]] = {}
+        self._lock = threading.Lock()
         self._logged_keys: set[str] = set()
         self._log_overflow = False
 
     # ------------------------------------------------------------------ callbacks
     # Each runs on the Zenoh receive thread: one clock read, one dict store, no decoding.
+    # The lock is held for a dict store only; it keeps the tick's swap in drain() from
+    # racing a store into the dict being decoded.
     def _store(self, kind: str, sample: object) -> None:
         rx = self.clock()
         key = (kind, str(sample.key_expr))  # type: ignore[attr-defined]
-        if key in self._pending:
-            self.superseded += 1
-        self._pending[key] = (sample.payload.to_bytes(), rx)  # type: ignore[attr-defined]
-        self.received[kind] += 1
+        raw = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        with self._lock:
+            if key in self._pending:
+                self.superseded += 1
+            self._pending[key] = (raw, rx)
+            self.received[kind] += 1
 
     def on_state(self, sample: object) -> None:
         self._store(KIND_STATE, sample)
@@ -163,15 +169,18 @@ class Inputs:
     def offer(self, kind: str, key: str, payload: bytes, rx: float | None = None) -> None:
         """Store a raw sample as a callback would (for replay and in-process feeding)."""
         k = (kind, key)
-        if k in self._pending:
-            self.superseded += 1
-        self._pending[k] = (bytes(payload), self.clock() if rx is None else rx)
-        self.received[kind] += 1
+        rx = self.clock() if rx is None else rx
+        with self._lock:
+            if k in self._pending:
+                self.superseded += 1
+            self._pending[k] = (bytes(payload), rx)
+            self.received[kind] += 1
 
     # ------------------------------------------------------------------ the tick's side
     def drain(self) -> int:
         """Decode every pending sample and keep the valid ones; return how many were valid."""
-        pending, self._pending = self._pending, {}  # one atomic swap under the GIL
+        with self._lock:
+            pending, self._pending = self._pending, {}
         valid = 0
         # Single states are gathered and stored in one vectorised update; a row only
         # replaces one received earlier, so the order of keys here does not matter.
@@ -221,7 +230,8 @@ class Inputs:
         self.obstacles[o.name] = Latest(o, rx)
 
     def _drop(self, key: str, reason: str, detail: str) -> None:
-        self.dropped[reason] += 1
+        with self._lock:
+            self.dropped[reason] += 1
         if key in self._logged_keys:
             return
         if len(self._logged_keys) >= _MAX_LOGGED_KEYS:
@@ -232,6 +242,12 @@ class Inputs:
         self._logged_keys.add(key)
         log.warning("dropped a malformed payload on %s (%s: %s); further ones on this key are only counted",
                     key, reason, detail[:200])
+
+    def counters(self) -> dict[str, object]:
+        """A consistent snapshot of the counters (safe from any thread)."""
+        with self._lock:
+            return {"received": dict(self.received), "dropped": dict(self.dropped),
+                    "superseded": self.superseded, "decoded": self.decoded}
 
     def forget_obstacle(self, name: str) -> None:
         self.obstacles.pop(name, None)
