@@ -1,0 +1,278 @@
+"""The pymavlink back end: MAVLink 2 over UDP, TCP or serial, read without blocking.
+
+Commands are COMMAND_LONG resent every ``resend_s`` until COMMAND_ACK (bounded by
+``tries``); the takeoff altitude is the PARAM_SET of PX4's MIS_TAKEOFF_ALT, confirmed by
+its PARAM_VALUE echo. Setpoints are SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED,
+type_mask 3527 (velocity only), sent by the bridge at its setpoint rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+
+os.environ.setdefault("MAVLINK20", "1")  # signing and PX4 need MAVLink 2; set before pymavlink loads a dialect
+
+from pymavlink import mavutil  # noqa: E402
+
+from adapters.link import Link, Pending  # noqa: E402
+from adapters.urls import LinkUrl  # noqa: E402
+
+__all__ = ["PymavlinkLink", "TYPE_MASK_VELOCITY", "px4_custom_mode", "result_name"]
+
+log = logging.getLogger("adapters.pymavlink")
+mavlink = mavutil.mavlink
+
+TYPE_MASK_VELOCITY = 3527  # 0b0000110111000111: velocity only
+FRAME_LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
+
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
+PX4_SUB_LOITER = 3
+AP_GUIDED, AP_LOITER = 4, 5
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+NAN = math.nan
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's HEARTBEAT custom_mode: main << 16 | sub << 24."""
+    return (main << 16) | (sub << 24)
+
+
+def result_name(result: int) -> str:
+    e = mavlink.enums["MAV_RESULT"].get(result)
+    return e.name if e else f"MAV_RESULT_{result}"
+
+
+class _Cmd:
+    def __init__(self, pending: Pending, command: int, params: tuple, tries: int) -> None:
+        self.pending, self.command, self.params, self.tries_left = pending, command, params, tries
+        self.sent = 0
+        self.next_t = 0.0
+
+
+class PymavlinkLink(Link):
+    name = "pymavlink"
+
+    def __init__(self, url: LinkUrl, *, source_system: int = 245, source_component: int = 190,
+                 resend_s: float = 0.5, tries: int = 5, **kw) -> None:
+        super().__init__(url, **kw)
+        self.source_system, self.source_component = source_system, source_component
+        self.resend_s, self.tries = resend_s, tries
+        self.conn = None
+        self._cmds: dict[int, _Cmd] = {}
+        self._params: dict[str, tuple[Pending, float, int, float]] = {}
+        self._next_hb = 0.0
+        self._boot = time.monotonic()
+        self._compid = 1
+        self._base_mode = 0
+
+    # ------------------------------------------------------------------ lifetime
+    def open(self) -> None:
+        kw = dict(source_system=self.source_system, source_component=self.source_component, dialect="ardupilotmega")
+        if self.url.kind == "serial":
+            kw["baud"] = self.url.baud
+        if self.url.kind == "tcp":
+            kw.update(autoreconnect=True, retries=0)
+        self.conn = mavutil.mavlink_connection(self.url.pymavlink(), **kw)
+        if self.signing_key:
+            # Outgoing messages are signed; incoming ones must carry a valid signature.
+            self.conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self.is_open = True
+
+    def close(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+        self.conn = None
+        self.is_open = False
+
+    def fileno(self) -> int | None:
+        if self.conn is None:
+            return None
+        port = getattr(self.conn, "port", None)
+        if port is not None and hasattr(port, "fileno"):
+            return port.fileno()
+        fd = getattr(self.conn, "fd", None)
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    # ------------------------------------------------------------------ receive
+    def pump(self) -> None:
+        if self.conn is None:
+            return
+        for _ in range(1000):  # bounded: one call drains at most this many messages
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ConnectionError) as exc:
+                log.debug("%s: read failed: %s", self.url, exc)
+                return
+            if msg is None:
+                return
+            self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.telem.rejected += 1
+            return
+        src = msg.get_srcSystem()
+        t = self.telem
+        if kind == "HEARTBEAT":
+            if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return
+            if t.sysid == 0:
+                if self.want_sysid is not None and src != self.want_sysid:
+                    t.rejected += 1
+                    return
+                t.sysid, self._compid = src, msg.get_srcComponent()
+            if src != t.sysid:
+                t.rejected += 1
+                return
+            now = time.monotonic()
+            t.hb_rx, t.hb_count = now, t.hb_count + 1
+            t.autopilot = "ardupilot" if msg.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+            t.armed = bool(msg.base_mode & ARMED_FLAG)
+            self._base_mode = msg.base_mode
+            t.mode = mavutil.mode_string_v10(msg)
+            if t.autopilot == "px4":
+                t.external = (msg.custom_mode >> 16) & 0xFF == PX4_MAIN_OFFBOARD
+            else:
+                t.external = msg.custom_mode == AP_GUIDED
+            return
+        if t.sysid == 0 or src != t.sysid:
+            return
+        if kind == "GLOBAL_POSITION_INT":
+            if 0 <= msg.time_boot_ms + 2000 < t.time_boot_ms:
+                t.reboots += 1
+                log.warning("%s: time_boot_ms went back from %d to %d: vehicle rebooted", self.url, t.time_boot_ms, msg.time_boot_ms)
+            t.time_boot_ms = msg.time_boot_ms
+            t.pos_rx, t.pos_rx_wall = time.monotonic(), time.time()
+            t.pos_count += 1
+            t.lat_deg, t.lon_deg = msg.lat * 1e-7, msg.lon * 1e-7
+            t.alt_amsl_m, t.rel_alt_m = msg.alt * 1e-3, msg.relative_alt * 1e-3
+            t.vn, t.ve, t.vd = msg.vx * 1e-2, msg.vy * 1e-2, msg.vz * 1e-2
+            if self.on_position:
+                self.on_position(t)
+        elif kind == "COMMAND_ACK":
+            cmd = self._cmds.get(msg.command)
+            if cmd is None:
+                return
+            if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                cmd.next_t = time.monotonic() + 2 * self.resend_s
+                return
+            del self._cmds[msg.command]
+            cmd.pending.resolve(msg.result == mavlink.MAV_RESULT_ACCEPTED, result_name(msg.result))
+        elif kind == "PARAM_VALUE":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            entry = self._params.get(name.rstrip("\x00"))
+            if entry and abs(msg.param_value - entry[1]) < 1e-3:
+                del self._params[name]
+                entry[0].resolve(True, "PARAM_VALUE")
+        elif kind == "HOME_POSITION":
+            t.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    # ------------------------------------------------------------------ send
+    def service(self, now: float) -> None:
+        if self.conn is None:
+            return
+        if now >= self._next_hb:
+            self._next_hb = now + 1.0
+            self._send(self.conn.mav.heartbeat_send, mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                       mavlink.MAV_STATE_ACTIVE)
+        for cid, cmd in list(self._cmds.items()):
+            if now < cmd.next_t:
+                continue
+            if cmd.tries_left <= 0:
+                del self._cmds[cid]
+                cmd.pending.resolve(False, f"TIMEOUT (no COMMAND_ACK after {cmd.sent} sends)")
+                continue
+            cmd.tries_left -= 1
+            self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid, cmd.command,
+                       min(cmd.sent, 255), *cmd.params)
+            cmd.sent += 1
+            cmd.next_t = now + self.resend_s
+        for name, (pending, value, tries_left, next_t) in list(self._params.items()):
+            if now < next_t:
+                continue
+            if tries_left <= 0:
+                del self._params[name]
+                pending.resolve(False, f"TIMEOUT (no PARAM_VALUE for {name})")
+                continue
+            self._send(self.conn.mav.param_set_send, self.telem.sysid, self._compid, name.encode(), value,
+                       mavlink.MAV_PARAM_TYPE_REAL32)
+            self._params[name] = (pending, value, tries_left - 1, now + self.resend_s)
+
+    def _send(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except OSError as exc:  # e.g. udpin before the peer's address is known, or a dropped TCP link
+            log.debug("%s: send failed: %s", self.url, exc)
+
+    def command(self, what: str, command: int, *params: float) -> Pending:
+        """Send COMMAND_LONG until acknowledged (bounded); a new one replaces a pending one of the same id."""
+        p = Pending(what)
+        params = tuple(params) + (0.0,) * (7 - len(params))
+        old = self._cmds.get(command)
+        if old:
+            old.pending.resolve(False, "SUPERSEDED")
+        self._cmds[command] = _Cmd(p, command, params, self.tries)
+        self.service(time.monotonic())
+        return p
+
+    def set_param(self, name: str, value: float) -> Pending:
+        p = Pending(f"set {name}")
+        self._params[name] = (p, float(value), self.tries, 0.0)
+        self.service(time.monotonic())
+        return p
+
+    def _nan(self) -> float:
+        return NAN if self.telem.autopilot == "px4" else 0.0
+
+    def prepare_takeoff(self, rel_alt_m: float) -> Pending:
+        if self.telem.autopilot == "ardupilot":
+            # ArduPilot takes off in GUIDED with the altitude in NAV_TAKEOFF's p7.
+            return self.command("set GUIDED", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_GUIDED, 0)
+        return self.set_param("MIS_TAKEOFF_ALT", rel_alt_m)
+
+    def arm(self) -> Pending:
+        return self.command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def takeoff(self, rel_alt_m: float) -> Pending:
+        if self.telem.autopilot == "ardupilot":
+            return self.command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, rel_alt_m)
+        # PX4: p7 NaN means "use MIS_TAKEOFF_ALT", set in prepare_takeoff (MAVSDK does the same).
+        return self.command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN)
+
+    def _armed_flag(self) -> int:
+        return CUSTOM | (ARMED_FLAG if self.telem.armed else 0)
+
+    def start_external(self) -> Pending:
+        if self.telem.autopilot == "ardupilot":
+            return self.command("set GUIDED", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_GUIDED, 0)
+        return self.command("set OFFBOARD", mavlink.MAV_CMD_DO_SET_MODE, self._armed_flag(), PX4_MAIN_OFFBOARD, 0)
+
+    def end_action(self, kind: str) -> Pending:
+        ap = self.telem.autopilot == "ardupilot"
+        if kind == "hold":
+            if ap:
+                return self.command("hold (LOITER)", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_LOITER, 0)
+            return self.command("hold (AUTO.LOITER)", mavlink.MAV_CMD_DO_SET_MODE, self._armed_flag(), PX4_MAIN_AUTO,
+                                PX4_SUB_LOITER)
+        if kind == "land":
+            n = self._nan()
+            return self.command("land", mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, n, n, n, n)
+        if kind == "return":
+            return self.command("return", mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        raise ValueError(f"unknown action {kind!r}")
+
+    def send_velocity(self, vn: float, ve: float, vd: float) -> None:
+        if self.conn is None or self.telem.sysid == 0:
+            return
+        boot_ms = int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
+        self._send(self.conn.mav.set_position_target_local_ned_send, boot_ms, self.telem.sysid, self._compid,
+                   FRAME_LOCAL_NED, TYPE_MASK_VELOCITY, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
+        self.setpoints_sent += 1

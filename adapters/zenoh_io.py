@@ -1,0 +1,139 @@
+"""The bridge's Zenoh side: states and statuses out, setpoints and guidance liveliness in.
+
+Everything goes through ``guidance.wire`` (keys, payloads, encodings). Subscriber
+callbacks only decode, validate and store the latest setpoint per UAV with its receipt
+time on this process's monotonic clock (a slow callback would stall the whole session's
+receive path); the bridge's loop reads them. Invalid payloads are dropped and counted by
+reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+
+import zenoh
+
+from guidance import wire
+
+__all__ = ["ZenohIO", "SetpointIn"]
+
+log = logging.getLogger("adapters.zenoh")
+
+
+class SetpointIn:
+    """A received planar setpoint: swarm-frame velocity (m/s) and its receipt time (monotonic s)."""
+
+    __slots__ = ("vx", "vy", "rx", "t", "branch")
+
+    def __init__(self, vx: float, vy: float, rx: float, t: float, branch: str) -> None:
+        self.vx, self.vy, self.rx, self.t, self.branch = vx, vy, rx, t, branch
+
+
+_BATCH_BRANCH = ("tracking", "repelling", "hold")
+
+
+class ZenohIO:
+    """One session's publishers and subscribers for the UAVs this bridge serves."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, ids: list[int]) -> None:
+        self.session = session
+        self.keys = wire.Keys(prefix)
+        self.ids = set(ids)
+        self.setpoints: dict[int, SetpointIn] = {}
+        self.drops: Counter[str] = Counter()
+        self.received = 0
+        self.guidance_tokens: set[str] = set()
+        self.guidance_seen = False
+        self._lock = threading.Lock()
+        state_enc = zenoh.Encoding(wire.encoding_of(wire.UavState))
+        status_enc = zenoh.Encoding(wire.encoding_of(wire.VehicleStatus))
+        self._state_pub = {i: session.declare_publisher(self.keys.state(i), encoding=state_enc) for i in ids}
+        self._status_pub = {
+            i: session.declare_publisher(self.keys.status(i), encoding=status_enc,
+                                         congestion_control=zenoh.CongestionControl.BLOCK)
+            for i in ids
+        }
+        self._metrics_enc = zenoh.Encoding(wire.encoding_of(wire.Metrics))
+        self._tokens: dict[int, object] = {}
+        self._subs = [
+            session.declare_subscriber(self.keys.setpoint("*"), self._on_setpoint),
+            session.declare_subscriber(self.keys.setpoint_batch("*"), self._on_batch),
+            session.liveliness().declare_subscriber(self.keys.alive_guidance("*"), self._on_guidance, history=True),
+        ]
+
+    # ------------------------------------------------------------------ in (Zenoh's threads)
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        rx = time.monotonic()
+        try:
+            sp = wire.decode(sample.payload.to_bytes(), wire.Setpoint)
+        except wire.WireError as exc:
+            self.drops[exc.reason] += 1
+            return
+        if str(sp.id) != self.keys.last_chunk(str(sample.key_expr)):
+            self.drops["key_id"] += 1
+            return
+        if sp.id not in self.ids:
+            return
+        self.received += 1
+        self.setpoints[sp.id] = SetpointIn(sp.vx, sp.vy, rx, sp.t, sp.branch)
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        rx = time.monotonic()
+        try:
+            b = wire.decode(sample.payload.to_bytes(), wire.SetpointBatch)
+        except wire.WireError as exc:
+            self.drops[exc.reason] += 1
+            return
+        for i, uid in enumerate(b.ids):
+            if uid in self.ids:
+                self.received += 1
+                self.setpoints[uid] = SetpointIn(b.vx[i], b.vy[i], rx, b.t, _BATCH_BRANCH[b.branch[i]])
+
+    def _on_guidance(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.guidance_tokens.add(key)
+                self.guidance_seen = True
+                log.info("guidance up: %s", key)
+            else:
+                self.guidance_tokens.discard(key)
+                log.warning("guidance token gone: %s (%d left)", key, len(self.guidance_tokens))
+
+    def guidance_alive(self) -> bool | None:
+        """True while a guidance token is declared, False once all are gone, None if none was ever seen."""
+        if not self.guidance_seen:
+            return None
+        return bool(self.guidance_tokens)
+
+    # ------------------------------------------------------------------ out (the bridge's thread)
+    def publish_state(self, state: wire.UavState) -> None:
+        self._state_pub[state.id].put(wire.encode(state))
+
+    def publish_status(self, status: wire.VehicleStatus) -> None:
+        self._status_pub[status.id].put(wire.encode(status))
+
+    def publish_metrics(self, name: str, values: dict) -> None:
+        m = wire.Metrics(t=time.time(), part="bridge", values=values)
+        self.session.put(self.keys.metrics("bridge", name), wire.encode(m), encoding=self._metrics_enc)
+
+    def declare_alive(self, uav_id: int) -> None:
+        if uav_id not in self._tokens:
+            self._tokens[uav_id] = self.session.liveliness().declare_token(self.keys.alive_uav(uav_id))
+
+    def drop_alive(self, uav_id: int) -> None:
+        token = self._tokens.pop(uav_id, None)
+        if token is not None:
+            token.undeclare()
+
+    def close(self) -> None:
+        for uid in list(self._tokens):
+            self.drop_alive(uid)
+        for s in self._subs:
+            s.undeclare()
+        for p in list(self._state_pub.values()) + list(self._status_pub.values()):
+            p.undeclare()
+        self._subs = []
