@@ -284,6 +284,8 @@ def decode(data: bytes | bytearray | memoryview, kind: type[P]) -> P:
         return _raise("schema", text)
     except msgspec.DecodeError as exc:
         return _raise("encoding", str(exc))
+    except RecursionError:  # msgspec skips unknown fields recursively: deep nesting raises this
+        return _raise("encoding", "nesting too deep")
 
 
 def _raise(reason: str, detail: str):  # noqa: ANN202 - never returns
