@@ -68,6 +68,11 @@ class _Tagged(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, tag_fiel
     def __post_init__(self) -> None:
         _check_finite(self)
 
+    @property
+    def kind(self) -> str:
+        """The section's ``kind`` tag, as written in the file."""
+        return str(self.__struct_config__.tag)
+
 
 # ----------------------------------------------------------------------------- placement
 class ListPlacement(_Tagged, tag="list"):
@@ -306,10 +311,43 @@ class Bridge(_Section):
     max_restarts: Annotated[int, msgspec.Meta(ge=0)] = 3  # lifecycle restarts after a reboot or unexpected disarm
 
 
+class SitlFault(_Section):
+    """One scheduled fault of the stand-in (see docs/sitl.md).
+
+    kind: "silence" (no packets either way for ``for_s``), "reboot" (silent for ``for_s``,
+    then back on the ground, disarmed, with a new boot time) or "gps_loss" (no position
+    messages, GPS health bit cleared, no fix, for ``for_s``). ``ids`` are UAV ids; empty
+    means every vehicle. ``at_s`` is on the sim clock from the stand-in's start.
+    """
+
+    kind: Literal["silence", "reboot", "gps_loss"]
+    at_s: NonNegative
+    for_s: NonNegative = 1.0
+    ids: list[int] = []
+
+
 class Sitl(_Section):
-    """The stand-in's clock and faults (see docs/sitl.md)."""
+    """The stand-in's clock, stream rates, link faults and scheduled faults (see docs/sitl.md).
+
+    Stream rates are sim-clock Hz; 0 turns a stream off. ``position_hz`` and
+    ``attitude_hz`` default to ``[rates].telemetry_hz``. Per-vehicle autopilot flavour
+    comes from ``[[vehicles.entries]]`` (``id`` and ``autopilot``), else ``[vehicles]``.
+    """
 
     speed_up: Positive = 1.0
+    tick_hz: Positive = 100.0  # kinematics step and telemetry scheduling rate (sim Hz)
+    heartbeat_hz: NonNegative = 1.0
+    position_hz: NonNegative | None = None  # GLOBAL_POSITION_INT and LOCAL_POSITION_NED
+    attitude_hz: NonNegative | None = None  # ATTITUDE
+    status_hz: NonNegative = 1.0  # SYS_STATUS and EXTENDED_SYS_STATE
+    gps_hz: NonNegative = 1.0  # GPS_RAW_INT
+    home_hz: NonNegative = 0.5  # HOME_POSITION
+    loss_up: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0  # drop probability, vehicle -> client
+    loss_down: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0  # drop probability, client -> vehicle
+    latency_ms: NonNegative = 0.0  # added one-way delay, both directions
+    jitter_ms: NonNegative = 0.0  # uniform extra delay 0..jitter_ms (keeps packet order per link)
+    seed: int = 0  # for loss and jitter draws
+    faults: list[SitlFault] = []
 
 
 class ZenohSection(_Section):
@@ -492,6 +530,9 @@ def load_scenario(name_or_path: str | Path, count: int | None = None) -> Scenari
         m = re.match(r"Object missing required field `(.+)`", what)
         if m:
             key, what = ".".join(filter(None, [key, m.group(1)])), "required key is missing"
+        m = re.match(r"`(\w+)` (.+)", what)  # raised by a section's own checks
+        if m:
+            key, what = ".".join(filter(None, [key, m.group(1)])), m.group(2)
         raise ScenarioError(f"{path}: {key or '(top level)'}: {what}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
