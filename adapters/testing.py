@@ -1,0 +1,127 @@
+"""Run the bridge as a subprocess, for tests and for the daemon/``up`` integration.
+
+``BridgeProcess`` starts ``swarm-guidance bridge`` with explicit Zenoh endpoints and stops
+it by its PID: SIGTERM (the controlled stop), then SIGKILL after a grace period. It never
+signals anything it did not start. ``free_udp_base(n)`` finds n consecutive free UDP
+ports on loopback for a stand-in's ``--port-base``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["BridgeProcess", "free_udp_base", "free_udp_port"]
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free right now on ``host``."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def free_udp_base(n: int, host: str = "127.0.0.1", tries: int = 50) -> int:
+    """The first of ``n`` consecutive UDP ports that are all free right now."""
+    for _ in range(tries):
+        base = free_udp_port(host)
+        if base + n > 65535:
+            continue
+        socks = []
+        try:
+            for p in range(base, base + n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((host, p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no block of {n} free UDP ports found on {host}")
+
+
+class BridgeProcess:
+    """``swarm-guidance bridge SCENARIO ...`` in a child process, with its log in a file.
+
+    Parameters
+    ----------
+    scenario : str
+        Scenario name or path.
+    connect : list of str
+        Zenoh endpoints to connect to (e.g. a router on a free port), passed as ``--connect``.
+    args : list of str
+        Any further bridge flags (``--vehicle``, ``--count``, ``--backend``...).
+    """
+
+    def __init__(self, scenario: str | Path, connect: list[str], args: list[str] | None = None,
+                 verbose: bool = True, env: dict[str, str] | None = None) -> None:
+        self.cmd = [sys.executable, "-m", "guidance.cli"] + (["-v"] if verbose else []) + ["bridge", str(scenario)]
+        for ep in connect:
+            self.cmd += ["--connect", ep]
+        self.cmd += list(args or [])
+        self.env = dict(os.environ, **(env or {}))
+        self.proc: subprocess.Popen | None = None
+        self._log = tempfile.NamedTemporaryFile(prefix="bridge-", suffix=".log", delete=False)
+        self.log_path = Path(self._log.name)
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+    def start(self) -> "BridgeProcess":
+        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=self.env,
+                                     stdin=subprocess.DEVNULL)
+        return self
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def log_text(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def send_signal(self, sig: int = signal.SIGTERM) -> None:
+        if self.alive():
+            os.kill(self.proc.pid, sig)
+
+    def stop(self, timeout: float = 30.0, sig: int = signal.SIGTERM) -> int:
+        """Controlled stop (SIGTERM by PID), waiting up to ``timeout``; then SIGKILL. Returns the exit code."""
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.kill(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        return self.proc.returncode
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout)
+
+    def __enter__(self) -> "BridgeProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop(timeout=10.0)
+        self._log.close()
+
+    def wait_for_log(self, text: str, timeout: float) -> bool:
+        """True once ``text`` appears in the log (bounded by ``timeout``)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if text in self.log_text():
+                return True
+            if not self.alive():
+                return text in self.log_text()
+            time.sleep(0.1)
+        return False

@@ -1,0 +1,185 @@
+"""The pymavlink back end against a MAVLink peer on real loopback UDP sockets.
+
+The peer is a plain pymavlink endpoint playing the vehicle's side of the protocol, so the
+bytes the link sends are parsed by an independent MAVLink parser, and the link parses
+bytes it did not build.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from adapters.pymavlink_link import TYPE_MASK_VELOCITY, PymavlinkLink, px4_custom_mode
+from adapters.testing import free_udp_port
+from adapters.urls import parse_url
+
+from pymavlink import mavutil  # noqa: E402  (after adapters: MAVLink 2)
+
+mavlink = mavutil.mavlink
+KEY = bytes(range(32))
+
+
+def poll(link: PymavlinkLink, cond, timeout: float = 3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        link.pump()
+        link.service(time.monotonic())
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def recv(peer, kind: str, timeout: float = 3.0, link: PymavlinkLink | None = None):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if link:
+            link.service(time.monotonic())
+        m = peer.recv_match(type=kind, blocking=True, timeout=0.05)
+        if m is not None:
+            return m
+    return None
+
+
+@pytest.fixture
+def pair():
+    port = free_udp_port()
+    link = PymavlinkLink(parse_url(f"udpin:127.0.0.1:{port}"), resend_s=0.1, tries=3)
+    link.open()
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    yield link, peer
+    peer.close()
+    link.close()
+
+
+def px4_heartbeat(peer, armed=False, main=4, sub=3):
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    peer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, px4_custom_mode(main, sub),
+                            mavlink.MAV_STATE_ACTIVE)
+
+
+def test_heartbeat_position_and_setpoint_bytes(pair):
+    link, peer = pair
+    px4_heartbeat(peer, armed=True, main=6)
+    peer.mav.global_position_int_send(5000, int(47.397742e7), int(8.545594e7), 498_000, 10_000, 150, -250, 30, 0)
+    assert poll(link, lambda: link.telem.pos_count == 1)
+    t = link.telem
+    assert (t.sysid, t.autopilot, t.armed, t.external, t.mode) == (3, "px4", True, True, "OFFBOARD")
+    assert (t.lat_deg, t.lon_deg) == pytest.approx((47.397742, 8.545594), abs=1e-7)
+    assert (t.alt_amsl_m, t.rel_alt_m) == pytest.approx((498.0, 10.0))
+    assert (t.vn, t.ve, t.vd) == pytest.approx((1.5, -2.5, 0.3))
+    link.send_velocity(1.25, -0.5, 0.1)
+    m = recv(peer, "SET_POSITION_TARGET_LOCAL_NED")
+    assert m is not None
+    assert (m.target_system, m.target_component, m.coordinate_frame, m.type_mask) == (3, 1, 1, 3527)
+    assert TYPE_MASK_VELOCITY == 3527
+    assert (m.vx, m.vy, m.vz) == pytest.approx((1.25, -0.5, 0.1))
+    assert m.get_srcSystem() == 245
+
+
+def test_other_systems_and_gcs_are_ignored(pair):
+    link, peer = pair
+    peer.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    assert not poll(link, lambda: link.telem.hb_count > 0, timeout=0.3)
+    px4_heartbeat(peer)
+    assert poll(link, lambda: link.telem.hb_count == 1)
+    peer.mav.srcSystem = 9  # a second vehicle on the same port
+    peer.mav.global_position_int_send(1, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert not poll(link, lambda: link.telem.pos_count > 0, timeout=0.3)
+
+
+def test_command_denied_is_named_and_unanswered_times_out(pair):
+    link, peer = pair
+    px4_heartbeat(peer)
+    assert poll(link, lambda: link.telem.hb_count == 1)
+    p = link.arm()
+    m = recv(peer, "COMMAND_LONG", link=link)
+    assert (m.command, m.param1, m.target_system) == (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 3)
+    peer.mav.command_ack_send(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_DENIED)
+    assert poll(link, lambda: p.done)
+    assert (p.ok, p.result) == (False, "MAV_RESULT_DENIED")
+    # No answer: resent with a growing confirmation field, then a bounded timeout.
+    p = link.takeoff(5.0)
+    confirmations = []
+    end = time.monotonic() + 3.0
+    while not p.done and time.monotonic() < end:
+        link.pump()
+        link.service(time.monotonic())
+        m = peer.recv_match(type="COMMAND_LONG", blocking=True, timeout=0.02)
+        if m is not None:
+            assert m.command == mavlink.MAV_CMD_NAV_TAKEOFF and math.isnan(m.param7)  # PX4: MIS_TAKEOFF_ALT
+            confirmations.append(m.confirmation)
+    assert p.done and not p.ok and p.result.startswith("TIMEOUT")
+    assert confirmations == [0, 1, 2]
+
+
+def test_param_set_confirmed_by_echo(pair):
+    link, peer = pair
+    px4_heartbeat(peer)
+    assert poll(link, lambda: link.telem.hb_count == 1)
+    p = link.prepare_takeoff(7.5)
+    m = recv(peer, "PARAM_SET", link=link)
+    assert m.param_id == "MIS_TAKEOFF_ALT" and m.param_value == pytest.approx(7.5)
+    peer.mav.param_value_send(b"MIS_TAKEOFF_ALT", 2.5, mavlink.MAV_PARAM_TYPE_REAL32, 1, 0)  # not the value asked
+    assert not poll(link, lambda: p.done, timeout=0.15)
+    peer.mav.param_value_send(b"MIS_TAKEOFF_ALT", 7.5, mavlink.MAV_PARAM_TYPE_REAL32, 1, 0)
+    assert poll(link, lambda: p.done) and p.ok
+
+
+def test_ardupilot_modes_and_takeoff(pair):
+    link, peer = pair
+    peer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0)
+    assert poll(link, lambda: link.telem.hb_count == 1)
+    assert (link.telem.autopilot, link.telem.mode, link.telem.external) == ("ardupilot", "GUIDED", True)
+    link.takeoff(6.0)
+    m = recv(peer, "COMMAND_LONG", link=link)
+    assert m.command == mavlink.MAV_CMD_NAV_TAKEOFF and m.param7 == pytest.approx(6.0)
+    link.end_action("hold")
+    m = recv(peer, "COMMAND_LONG", link=link)
+    assert (m.command, m.param2) == (mavlink.MAV_CMD_DO_SET_MODE, 5.0)  # LOITER
+
+
+def test_reboot_detected_from_time_boot_ms(pair):
+    link, peer = pair
+    px4_heartbeat(peer)
+    peer.mav.global_position_int_send(60_000, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert poll(link, lambda: link.telem.pos_count == 1)
+    peer.mav.global_position_int_send(60_100, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert poll(link, lambda: link.telem.pos_count == 2) and link.telem.reboots == 0
+    peer.mav.global_position_int_send(1_200, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert poll(link, lambda: link.telem.pos_count == 3) and link.telem.reboots == 1
+
+
+def test_signing_both_directions():
+    port = free_udp_port()
+    link = PymavlinkLink(parse_url(f"udpin:127.0.0.1:{port}"), signing_key=KEY)
+    link.open()
+    unsigned = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    signed = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    signed.setup_signing(KEY, sign_outgoing=True)
+    wrong = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    wrong.setup_signing(bytes(32), sign_outgoing=True)
+    try:
+        px4_heartbeat(unsigned)
+        px4_heartbeat(wrong)
+        assert not poll(link, lambda: link.telem.hb_count > 0, timeout=0.5)
+        px4_heartbeat(signed)
+        assert poll(link, lambda: link.telem.hb_count == 1)
+        # The link's setpoints are signed with the key: the keyed peer accepts them...
+        link.send_velocity(0.5, 0.0, 0.0)
+        m = recv(signed, "SET_POSITION_TARGET_LOCAL_NED")
+        assert m is not None and m._signed
+        # ...and a peer that requires a different key refuses them.
+        px4_heartbeat(wrong)
+        time.sleep(0.05)
+        link.pump()
+        link.send_velocity(0.5, 0.0, 0.0)  # goes to the last sender, the wrong-key peer
+        assert recv(wrong, "SET_POSITION_TARGET_LOCAL_NED", timeout=0.5) is None
+    finally:
+        for c in (unsigned, signed, wrong):
+            c.close()
+        link.close()

@@ -1,0 +1,95 @@
+"""The bridge's Zenoh side over real sessions on loopback (a router on a free port)."""
+
+from __future__ import annotations
+
+import time
+
+import zenoh
+
+from adapters.zenoh_io import ZenohIO
+from guidance import wire
+
+PREFIX = "swarm/test-io"
+
+
+def wait(cond, timeout=3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_setpoints_per_key_and_batched_with_validation(session_factory):
+    io = ZenohIO(session_factory(), PREFIX, [1, 2, 3])
+    pub = session_factory()
+    k = wire.Keys(PREFIX)
+    try:
+        time.sleep(0.3)
+        pub.put(k.setpoint(2), wire.encode(wire.Setpoint(t=time.time(), id=2, vx=0.5, vy=-0.25, branch="tracking")))
+        assert wait(lambda: 2 in io.setpoints)
+        sp = io.setpoints[2]
+        assert (sp.vx, sp.vy, sp.branch) == (0.5, -0.25, "tracking")
+        assert time.monotonic() - sp.rx < 3.0
+        # Not ours, wrong key for the id, NaN, not JSON: none stored; the bad ones counted by reason.
+        pub.put(k.setpoint(9), wire.encode(wire.Setpoint(t=time.time(), id=9, vx=1.0, vy=0.0, branch="tracking")))
+        pub.put(k.setpoint(3), wire.encode(wire.Setpoint(t=time.time(), id=1, vx=1.0, vy=0.0, branch="tracking")))
+        pub.put(k.setpoint(1), b'{"v":1,"t":1.0,"id":1,"vx":NaN,"vy":0,"branch":"hold"}')
+        pub.put(k.setpoint(1), b"not json")
+        assert wait(lambda: sum(io.drops.values()) >= 3)
+        assert io.drops["key_id"] == 1 and io.drops["encoding"] >= 1
+        assert 1 not in io.setpoints and 3 not in io.setpoints and 9 not in io.setpoints
+        batch = wire.SetpointBatch(t=time.time(), ids=[1, 3, 7], vx=[0.1, 0.3, 0.7], vy=[-0.1, -0.3, -0.7],
+                                   branch=[0, 1, 2], input_age_s=[0.0, 0.0, 0.0])
+        pub.put(k.setpoint_batch("shard0"), wire.encode(batch))
+        assert wait(lambda: 1 in io.setpoints and 3 in io.setpoints)
+        assert (io.setpoints[3].vx, io.setpoints[3].vy, io.setpoints[3].branch) == (0.3, -0.3, "repelling")
+        assert 7 not in io.setpoints
+    finally:
+        io.close()
+
+
+def test_guidance_liveliness_tracking(session_factory):
+    io = ZenohIO(session_factory(), PREFIX, [1])
+    try:
+        assert io.guidance_alive() is None  # never seen
+        daemon = session_factory()
+        tok_a = daemon.liveliness().declare_token(wire.Keys(PREFIX).alive_guidance("a"))
+        tok_b = daemon.liveliness().declare_token(wire.Keys(PREFIX).alive_guidance("b"))
+        assert wait(lambda: io.guidance_alive() is True and len(io.guidance_tokens) == 2)
+        tok_a.undeclare()
+        assert wait(lambda: len(io.guidance_tokens) == 1) and io.guidance_alive() is True
+        tok_b.undeclare()
+        assert wait(lambda: io.guidance_alive() is False)
+    finally:
+        io.close()
+
+
+def test_states_statuses_and_alive_tokens(session_factory):
+    io = ZenohIO(session_factory(), PREFIX, [4])
+    obs = session_factory()
+    k = wire.Keys(PREFIX)
+    got: dict[str, list] = {"state": [], "status": [], "alive": []}
+    subs = [
+        obs.declare_subscriber(k.state("*"), lambda s: got["state"].append((wire.decode(s.payload.to_bytes(), wire.UavState), str(s.encoding)))),
+        obs.declare_subscriber(k.status("*"), lambda s: got["status"].append(wire.decode(s.payload.to_bytes(), wire.VehicleStatus))),
+        obs.liveliness().declare_subscriber(k.alive_uav("*"), lambda s: got["alive"].append((str(s.key_expr), s.kind)), history=True),
+    ]
+    try:
+        time.sleep(0.3)
+        io.publish_state(wire.UavState(t=time.time(), id=4, x=1.0, y=2.0, z=-10.0, vx=0.1, vy=0.2, vz=0.0, mode="OFFBOARD", armed=True, rx_t=time.time()))
+        io.publish_status(wire.VehicleStatus(t=time.time(), id=4, phase="flying"))
+        io.declare_alive(4)
+        assert wait(lambda: got["state"] and got["status"] and got["alive"])
+        st, enc = got["state"][0]
+        assert (st.id, st.x, st.z, st.mode, st.armed) == (4, 1.0, -10.0, "OFFBOARD", True)
+        assert enc == wire.encoding_of(wire.UavState)
+        assert got["status"][0].phase == "flying"
+        assert got["alive"][0] == (k.alive_uav(4), zenoh.SampleKind.PUT)
+        io.drop_alive(4)
+        assert wait(lambda: len(got["alive"]) == 2) and got["alive"][1][1] == zenoh.SampleKind.DELETE
+    finally:
+        for s in subs:
+            s.undeclare()
+        io.close()
