@@ -16,14 +16,15 @@ from guidance.law import LawParams
 EPS = 1e-12
 
 
-def reference_setpoints(q, q_tar, v_tar, obstacles, p: LawParams) -> np.ndarray:
+def reference_setpoints(q, q_tar, v_tar, obstacles, p: LawParams, rows=None) -> np.ndarray:  # noqa: ANN001
+    """Setpoints (N, 2) agent by agent; with ``rows``, only those agents' rows (others 0)."""
     q = np.asarray(q, dtype=float)
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 5)
     n = len(q)
     out = np.zeros((n, 2))
     vt = math.hypot(v_tar[0], v_tar[1])
     theta_tar = math.atan2(v_tar[1], v_tar[0])
-    for i in range(n):
+    for i in range(n) if rows is None else rows:
         # Obstacles: mu_k q_ao_k, and the lambda-weighted obstacle speed term.
         mu_q_ao = [0.0, 0.0]
         mus = []

@@ -1,0 +1,93 @@
+"""Benchmark: ``guidance.law.setpoints`` against the per-agent reference, N = 10 .. 10,000.
+
+Agent density is held constant (10 agents per square metre, the paper's r = 0.2 m, so an
+agent has about 1.3 neighbours on average), with three obstacles in the field. For each N
+both are timed in this one process on the same state:
+
+* the fast law: best of several repeats of a whole-swarm evaluation;
+* the reference (tests/guidance/reference_law.py, the paper transcribed per agent): its
+  rows are independent, so at large N it is timed on a random sample of agents' rows and
+  scaled by N / sample, which measures the same per-row cost (each row still scans all N).
+
+Usage: python bench/bench_law.py [--sizes 10,100,1000,10000] [--markdown]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from guidance.law import LawParams, setpoints  # noqa: E402
+from tests.guidance.reference_law import reference_setpoints  # noqa: E402
+
+DENSITY = 10.0  # agents per m^2
+
+
+def make_state(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    side = math.sqrt(n / DENSITY)
+    q = rng.uniform(0, side, size=(n, 2))
+    obs = np.column_stack([rng.uniform(0, side, (3, 2)), rng.uniform(-1, 1, (3, 2)), np.full(3, 0.2)])
+    return q, np.array([side / 2, side + 1.0]), np.array([1.2, 0.0]), obs
+
+
+def time_fast(q, q_tar, v_tar, obs, p: LawParams, budget_s: float = 0.5) -> float:  # noqa: ANN001
+    best = math.inf
+    start = time.perf_counter()
+    runs = 0
+    while runs < 3 or (time.perf_counter() - start < budget_s and runs < 2000):
+        t0 = time.perf_counter()
+        setpoints(q, q_tar, v_tar, obs, p)
+        best = min(best, time.perf_counter() - t0)
+        runs += 1
+    return best
+
+
+def time_reference(q, q_tar, v_tar, obs, p: LawParams, rng: np.random.Generator, max_rows: int = 200) -> tuple[float, int]:  # noqa: ANN001
+    n = len(q)
+    rows = n if n <= max_rows else max_rows
+    sample = rng.choice(n, size=rows, replace=False) if rows < n else np.arange(n)
+    t0 = time.perf_counter()
+    reference_setpoints(q, q_tar, v_tar, obs, p, rows=sample)
+    return (time.perf_counter() - t0) * n / rows, rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="10,100,1000,10000")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    p = LawParams()
+    rng = np.random.default_rng(args.seed)
+    rows_out = []
+    for n in sizes:
+        q, q_tar, v_tar, obs = make_state(n, rng)
+        # Same answer first: the benchmark compares equal computations.
+        check = rng.choice(n, size=min(n, 50), replace=False)
+        np.testing.assert_allclose(setpoints(q, q_tar, v_tar, obs, p)[check],
+                                   reference_setpoints(q, q_tar, v_tar, obs, p, rows=check)[check], atol=1e-9)
+        fast = time_fast(q, q_tar, v_tar, obs, p)
+        ref, rows = time_reference(q, q_tar, v_tar, obs, p, rng)
+        rows_out.append((n, fast, ref, rows))
+    print(f"law benchmark: density {DENSITY:g} agents/m^2, 3 obstacles, r = {p.r} m; python {sys.version.split()[0]}, "
+          f"numpy {np.__version__}")
+    print()
+    print("| N | fast law, ms/tick | reference, ms/tick | reference rows timed | speed-up | fast growth vs previous N |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    prev = None
+    for n, fast, ref, rows in rows_out:
+        growth = "" if prev is None else f"{fast / prev:.1f}x"
+        print(f"| {n:,} | {fast * 1e3:.3f} | {ref * 1e3:,.1f} | {rows} | {ref / fast:,.0f}x | {growth} |")
+        prev = fast
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
