@@ -65,6 +65,7 @@ class PymavlinkLink(Link):
         self._cmds: dict[int, _Cmd] = {}
         self._params: dict[str, tuple[Pending, float, int, float]] = {}
         self._next_hb = 0.0
+        self._next_stream_req = 0.0
         self._boot = time.monotonic()
         self._compid = 1
         self._base_mode = 0
@@ -183,6 +184,17 @@ class PymavlinkLink(Link):
             self._next_hb = now + 1.0
             self._send(self.conn.mav.heartbeat_send, mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                        mavlink.MAV_STATE_ACTIVE)
+        if self.telem.sysid and now - self.telem.pos_rx > 2.0 and now >= self._next_stream_req:
+            # ArduPilot streams only on request; PX4 honours SET_MESSAGE_INTERVAL. Repeated until positions flow.
+            self._next_stream_req = now + 2.0
+            rate = max(1, int(round(self.telemetry_hz)))
+            self._send(self.conn.mav.request_data_stream_send, self.telem.sysid, self._compid,
+                       mavlink.MAV_DATA_STREAM_POSITION, rate, 1)
+            self._send(self.conn.mav.request_data_stream_send, self.telem.sysid, self._compid,
+                       mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, 2, 1)
+            self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid,
+                       mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                       1e6 / self.telemetry_hz, 0, 0, 0, 0, 0)
         for cid, cmd in list(self._cmds.items()):
             if now < cmd.next_t:
                 continue

@@ -33,13 +33,13 @@ def poll(link: PymavlinkLink, cond, timeout: float = 3.0) -> bool:
     return False
 
 
-def recv(peer, kind: str, timeout: float = 3.0, link: PymavlinkLink | None = None):
+def recv(peer, kind: str, timeout: float = 3.0, link: PymavlinkLink | None = None, command: int | None = None):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if link:
             link.service(time.monotonic())
         m = peer.recv_match(type=kind, blocking=True, timeout=0.05)
-        if m is not None:
+        if m is not None and (command is None or m.command == command):
             return m
     return None
 
@@ -96,7 +96,7 @@ def test_command_denied_is_named_and_unanswered_times_out(pair):
     px4_heartbeat(peer)
     assert poll(link, lambda: link.telem.hb_count == 1)
     p = link.arm()
-    m = recv(peer, "COMMAND_LONG", link=link)
+    m = recv(peer, "COMMAND_LONG", link=link, command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
     assert (m.command, m.param1, m.target_system) == (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 3)
     peer.mav.command_ack_send(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_DENIED)
     assert poll(link, lambda: p.done)
@@ -109,7 +109,7 @@ def test_command_denied_is_named_and_unanswered_times_out(pair):
         link.pump()
         link.service(time.monotonic())
         m = peer.recv_match(type="COMMAND_LONG", blocking=True, timeout=0.02)
-        if m is not None:
+        if m is not None and m.command != mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             assert m.command == mavlink.MAV_CMD_NAV_TAKEOFF and math.isnan(m.param7)  # PX4: MIS_TAKEOFF_ALT
             confirmations.append(m.confirmation)
     assert p.done and not p.ok and p.result.startswith("TIMEOUT")
@@ -135,11 +135,14 @@ def test_ardupilot_modes_and_takeoff(pair):
                             mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0)
     assert poll(link, lambda: link.telem.hb_count == 1)
     assert (link.telem.autopilot, link.telem.mode, link.telem.external) == ("ardupilot", "GUIDED", True)
+    # ArduPilot streams telemetry only when asked: the link asks until positions arrive.
+    m = recv(peer, "REQUEST_DATA_STREAM", link=link)
+    assert m is not None and m.start_stop == 1 and m.req_message_rate == 10
     link.takeoff(6.0)
-    m = recv(peer, "COMMAND_LONG", link=link)
+    m = recv(peer, "COMMAND_LONG", link=link, command=mavlink.MAV_CMD_NAV_TAKEOFF)
     assert m.command == mavlink.MAV_CMD_NAV_TAKEOFF and m.param7 == pytest.approx(6.0)
     link.end_action("hold")
-    m = recv(peer, "COMMAND_LONG", link=link)
+    m = recv(peer, "COMMAND_LONG", link=link, command=mavlink.MAV_CMD_DO_SET_MODE)
     assert (m.command, m.param2) == (mavlink.MAV_CMD_DO_SET_MODE, 5.0)  # LOITER
 
 
