@@ -43,7 +43,7 @@ import numpy as np
 
 from guidance.frames import GeoOrigin, geodetic_to_swarm
 from guidance.motion import Sampled
-from guidance.scenario import TrackMotion
+from guidance.scenario import ScenarioError, TrackMotion
 
 __all__ = ["Track", "TrackReport", "TrackError", "load_track", "read_track_file", "clean_samples", "detect_format",
            "GAP_FACTOR"]
@@ -71,8 +71,12 @@ _CSV_ALIASES = {
 _ALIAS_TO_NAME = {alias: name for name, aliases in _CSV_ALIASES.items() for alias in aliases}
 
 
-class TrackError(ValueError):
-    """A track file that cannot be used; the message names the file, where, and what."""
+class TrackError(ScenarioError):
+    """A track file that cannot be used; the message names the file, where, and what.
+
+    A ScenarioError (so a ValueError): the scenario that names the track cannot be used,
+    and every command reports it as one (exit code 2, the message on stderr).
+    """
 
 
 @dataclass
@@ -233,17 +237,19 @@ def clean_samples(raw: RawTrack, file: str, fmt: str, time_offset_s: float = 0.0
         if report.samples_read:
             raise TrackError(f"{file}: no usable samples: all {report.samples_read} read have a non-finite value")
         raise TrackError(f"{file}: no position samples in this file ({raw.source})")
-    # 3. equal stamps: their mean (t is non-decreasing now, so equal stamps are adjacent).
-    uniq, start = np.unique(t, return_index=True)
-    if uniq.size < t.size:
-        report.duplicates_merged = int(t.size - uniq.size)
-        counts = np.diff(np.append(start, t.size))
-        pos = np.add.reduceat(pos, start, axis=0) / counts[:, None]
-        vel = np.add.reduceat(vel, start, axis=0) / counts[:, None] if vel is not None else None
-        t = uniq
+    # Scenario time first: two stamps can become equal only now (t - t0 rounds), and
+    # the shift keeps the order (subtraction is monotone in floating point).
     t0 = float(t[0])
     report.first_stamp_s = t0
-    ts = t - t0 - time_offset_s
+    ts = (t - t0) - time_offset_s
+    # 3. equal stamps: their mean (ts is non-decreasing now, so equal stamps are adjacent).
+    uniq, start = np.unique(ts, return_index=True)
+    if uniq.size < ts.size:
+        report.duplicates_merged = int(ts.size - uniq.size)
+        counts = np.diff(np.append(start, ts.size))
+        pos = np.add.reduceat(pos, start, axis=0) / counts[:, None]
+        vel = np.add.reduceat(vel, start, axis=0) / counts[:, None] if vel is not None else None
+        ts = uniq
     # 4. gaps.
     if ts.size >= 2:
         dt = np.diff(ts)
@@ -470,7 +476,7 @@ def _read_ulog(path: Path, origin: GeoOrigin) -> RawTrack:
         raise TrackError(f"{path}: not a PX4 ULog (bad magic bytes)")
     try:
         ulog = ULog(str(path), message_name_filter_list=["vehicle_global_position"])
-    except (ULogException, struct.error, ValueError, IndexError, KeyError, UnicodeDecodeError) as exc:
+    except (ULogException, struct.error, ValueError, IndexError, KeyError, UnicodeDecodeError, OSError) as exc:
         raise TrackError(f"{path}: not a readable ULog: {type(exc).__name__}: {exc}") from None
     try:
         d = ulog.get_dataset("vehicle_global_position").data
