@@ -171,66 +171,84 @@ def evaluate(
 
 
 def _evaluate(q: np.ndarray, q_tar: np.ndarray, v_tar: np.ndarray, obs: np.ndarray, p: LawParams) -> LawResult:
+    # Written on x and y component arrays: a tick is a few dozen whole-swarm numpy
+    # operations, so small swarms (the paper's three agents) pay little per call.
     n = q.shape[0]
+    qx, qy = q[:, 0], q[:, 1]
 
-    # --- obstacles: weight mu_k and unit vector n_k = q_ao/|q_ao| for every (agent, obstacle)
+    # --- obstacles: mu_k |q_ao_k| and the unit vector n_k = q_ao/|q_ao|, per (agent, obstacle)
     # mu_k |q_ao_k| = xi2/rho (1/rho - 1/rho0) inside the band, so the push is written with
     # the unit vector; that keeps an agent at an obstacle's centre finite.
-    q_ao = obs[None, :, 0:2] - q[:, None, :]  # (N, M, 2)
-    d_ao = np.hypot(q_ao[..., 0], q_ao[..., 1])  # (N, M)
-    rho = np.maximum(d_ao - obs[None, :, 4], p.rho_min)
+    ax = obs[:, 0] - qx[:, None]  # (N, M)
+    ay = obs[:, 1] - qy[:, None]
+    d_ao = np.hypot(ax, ay)
+    rho = np.maximum(d_ao - obs[:, 4], p.rho_min)
     inside_band = rho <= p.rho0
-    push = np.where(inside_band, p.xi2 / rho * (1.0 / rho - 1.0 / p.rho0), 0.0)  # mu_k |q_ao_k|
-    # At the centre there is no direction: push along -x, deterministically.
+    push = np.where(inside_band, p.xi2 / rho * (1.0 / rho - 1.0 / p.rho0), 0.0)
     centred = d_ao < _EPS
-    n_ao = np.where(centred[..., None], np.array([1.0, 0.0]), q_ao / np.where(centred, 1.0, d_ao)[..., None])
-    obstacle_push = np.einsum("nm,nmc->nc", push, n_ao)  # sum_k mu_k q_ao_k, (N, 2)
+    if centred.any():
+        # At the centre there is no direction: push along -x, deterministically.
+        ax, ay, d_ao = np.where(centred, 1.0, ax), np.where(centred, 0.0, ay), np.where(centred, 1.0, d_ao)
+    nx, ny = ax / d_ao, ay / d_ao
+    push_x = (push * nx).sum(axis=1)  # sum_k mu_k q_ao_k
+    push_y = (push * ny).sum(axis=1)
 
-    # --- neighbours: pairs strictly closer than r, from a KD-tree (scales as N log N)
-    pairs = _close_pairs(q, p.r)
-    i_idx, j_idx = pairs[:, 0], pairs[:, 1]
-    q_ij = q[i_idx] - q[j_idx]  # from j to i, (P, 2)
-    d_ij = np.hypot(q_ij[:, 0], q_ij[:, 1])
-    coincident = d_ij < _EPS
-    # Coincident agents: the lower index is pushed along -x, the higher along +x.
-    u_ij = np.where(coincident[:, None], np.array([-1.0, 0.0]), q_ij / np.where(coincident, 1.0, d_ij)[:, None])
-    d_eff = np.maximum(d_ij, p.rho_min)
-    # -(1 - q_d/|q_ij|) q_ij / |q_ij|^2, pushing i away from j (and j away from i)
-    f_ij = (-(1.0 - p.q_d / d_eff) / d_eff)[:, None] * u_ij
-    repulsion = np.zeros((n, 2))
-    np.add.at(repulsion, i_idx, f_ij)
-    np.add.at(repulsion, j_idx, -f_ij)
-    counts = np.bincount(i_idx, minlength=n) + np.bincount(j_idx, minlength=n)
+    # --- neighbours: pairs strictly closer than r (dense for small N, KD-tree above)
+    i_idx, j_idx = _close_pairs(q, p.r)
+    if i_idx.size:
+        dx, dy = qx[i_idx] - qx[j_idx], qy[i_idx] - qy[j_idx]  # q_ij = q_i - q_j
+        d = np.hypot(dx, dy)
+        d_eff = np.maximum(d, p.rho_min)
+        coincident = d < _EPS
+        if coincident.any():
+            # Coincident agents: the lower index is pushed along -x, the higher along +x.
+            dx, dy, d = np.where(coincident, -1.0, dx), np.where(coincident, 0.0, dy), np.where(coincident, 1.0, d)
+        # -(1 - q_d/|q_ij|) q_ij/|q_ij|^2 on i, and its opposite on j
+        f = -(1.0 - p.q_d / d_eff) / (d_eff * d)
+        fx, fy = f * dx, f * dy
+        rep_x = np.bincount(i_idx, fx, n) - np.bincount(j_idx, fx, n)
+        rep_y = np.bincount(i_idx, fy, n) - np.bincount(j_idx, fy, n)
+        counts = np.bincount(i_idx, minlength=n) + np.bincount(j_idx, minlength=n)
+    else:
+        rep_x = rep_y = np.zeros(n)
+        counts = np.zeros(n, dtype=np.int64)
     repelling = counts > 0
 
     # --- Section 3.1, vector form of eq. 10 to 14
-    q_at = q_tar[None, :] - q  # (N, 2)
-    d_at = np.hypot(q_at[:, 0], q_at[:, 1])
-    g = p.xi1 * q_at - obstacle_push  # gradient direction of U_att + U_rep
-    g_norm = np.hypot(g[:, 0], g[:, 1])
+    at_x, at_y = q_tar[0] - qx, q_tar[1] - qy
+    d_at = np.hypot(at_x, at_y)
+    g_x, g_y = p.xi1 * at_x - push_x, p.xi1 * at_y - push_y  # down the gradient of U_att + U_rep
+    g_norm = np.hypot(g_x, g_y)
     no_gradient = g_norm < _EPS
-    e = g / np.where(no_gradient, 1.0, g_norm)[:, None]
-    e_perp = np.stack([-e[:, 1], e[:, 0]], axis=1)
-    lam = push / (p.xi1 * np.maximum(d_at, _EPS))[:, None]  # lambda_k, (N, M)
-    v_obs_along = np.einsum("mc,nmc->nm", obs[:, 2:4], n_ao)  # v_obs_k . q_ao_k/|q_ao_k|
-    along = np.abs(e @ v_tar + p.xi1 * d_at - np.sum(lam * v_obs_along, axis=1))
-    across = e_perp @ v_tar
-    u_track = along[:, None] * e + across[:, None] * e_perp
-    u_track[no_gradient] = v_tar  # agent at the target with no obstacle push: match it
+    g_norm = np.where(no_gradient, 1.0, g_norm)
+    ex, ey = g_x / g_norm, g_y / g_norm  # e; e_perp = (-ey, ex)
+    vtx, vty = float(v_tar[0]), float(v_tar[1])
+    # sum_k lambda_k v_obs_k . n_k, with lambda_k = mu_k |q_ao_k| / (xi1 |q_at|)
+    lam_v = (push * (obs[:, 2] * nx + obs[:, 3] * ny)).sum(axis=1) / (p.xi1 * np.maximum(d_at, _EPS))
+    along = np.abs(ex * vtx + ey * vty + p.xi1 * d_at - lam_v)
+    across = ex * vty - ey * vtx  # v_tar . e_perp
+    u = np.empty((n, 2))
+    u[:, 0] = along * ex - across * ey
+    u[:, 1] = along * ey + across * ex
+    if no_gradient.any():
+        u[no_gradient] = (vtx, vty)  # at the target with no obstacle push: match the target
 
     # --- Section 3.2, eq. 18
-    u_repel = repulsion - obstacle_push
+    if repelling.any():
+        u[repelling, 0] = (rep_x - push_x)[repelling]
+        u[repelling, 1] = (rep_y - push_y)[repelling]
 
-    u = np.where(repelling[:, None], u_repel, u_track)
+    # --- Theorem 3: saturate at v_max
     speed = np.hypot(u[:, 0], u[:, 1])
     saturated = speed > p.v_max
-    u = np.where(saturated[:, None], u * (p.v_max / np.where(saturated, speed, 1.0))[:, None], u)
+    if saturated.any():
+        u[saturated] *= (p.v_max / speed[saturated])[:, None]
 
     return LawResult(
-        setpoints=np.ascontiguousarray(u, dtype=np.float64),
+        setpoints=u,
         branch=repelling.astype(np.int8),
         neighbour_counts=counts.astype(np.int64),
-        obstacle_active=np.any(inside_band, axis=1),
+        obstacle_active=inside_band.any(axis=1),
         saturated=saturated,
     )
 
@@ -243,33 +261,33 @@ def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
-def _close_pairs(q: np.ndarray, r: float) -> np.ndarray:
-    """Index pairs (i < j) with |q_i - q_j| < r strictly, shape (P, 2) int64."""
-    empty = np.zeros((0, 2), dtype=np.int64)
+def _close_pairs(q: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), i < j, with |q_i - q_j| < r strictly: two (P,) int arrays."""
     n = q.shape[0]
     if n < 2:
-        return empty
-    if n <= _DENSE_MAX and not np.any(np.abs(q) > _HUGE):
+        return _NO_PAIRS
+    huge = np.abs(q).max(axis=1) > _HUGE
+    if n <= _DENSE_MAX and not huge.any():
         # Small swarms: all pairs at once is cheaper than building a tree.
         i, j = upper_pairs(n)
-        d = q[i] - q[j]
-        close = np.hypot(d[:, 0], d[:, 1]) < r
-        return np.stack([i[close], j[close]], axis=1).astype(np.int64)
-    # The KD-tree overflows on coordinates near the float64 limit. Out there the spacing
-    # of floats is far above any r, so only identical points can be neighbours.
-    huge = np.any(np.abs(q) > _HUGE, axis=1)
-    normal_idx = np.flatnonzero(~huge)
-    found = [empty]
-    if normal_idx.size >= 2:
-        pairs = cKDTree(q[normal_idx]).query_pairs(r, output_type="ndarray")  # |q_ij| <= r
-        found.append(normal_idx[pairs.astype(np.int64)].reshape(-1, 2))
-    if np.count_nonzero(huge) >= 2:
-        found.append(_identical_pairs(q, np.flatnonzero(huge)))
-    pairs = np.concatenate(found)
-    d = q[pairs[:, 0]] - q[pairs[:, 1]]
-    return pairs[np.hypot(d[:, 0], d[:, 1]) < r]
+    else:
+        # The KD-tree overflows on coordinates near the float64 limit. Out there the spacing
+        # of floats is far above any r, so only identical points can be neighbours.
+        normal_idx = np.flatnonzero(~huge)
+        found = [np.zeros((0, 2), dtype=np.int64)]
+        if normal_idx.size >= 2:
+            pairs = cKDTree(q[normal_idx]).query_pairs(r, output_type="ndarray")  # |q_ij| <= r
+            found.append(normal_idx[pairs.astype(np.int64)].reshape(-1, 2))
+        if np.count_nonzero(huge) >= 2:
+            found.append(_identical_pairs(q, np.flatnonzero(huge)))
+        pairs = np.concatenate(found)
+        i, j = pairs[:, 0], pairs[:, 1]
+    d = q[i] - q[j]
+    close = np.hypot(d[:, 0], d[:, 1]) < r
+    return i[close], j[close]
 
 
+_NO_PAIRS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
 _HUGE = 1e100
 _DENSE_MAX = 48  # below this many agents the O(N^2) pair list beats a KD-tree
 
