@@ -1,0 +1,191 @@
+"""The bridge against the real stand-in: real UDP MAVLink, a real bridge subprocess, real Zenoh.
+
+Tolerances (stated): a state on Zenoh is within 0.3 m of the stand-in's truth at the same
+instant (telemetry period 0.1 s + link latency at up to 0.6 m/s); a commanded displacement
+over T seconds is v T within 25% + 0.2 m (the stand-in's first-order response, tau 0.3 s);
+the setpoint rate at the vehicle is 20 Hz within 20%.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from tests.adapters.stack import Stack
+
+pytestmark = pytest.mark.slow
+mavlink = mavutil.mavlink
+KEY_HEX = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+
+def until(cond, timeout: float, step: float = 0.05) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+def horiz(v) -> float:
+    return float(np.hypot(v[0], v[1]))
+
+
+def fly_and_check_motion(st: Stack, seconds: float = 2.5) -> None:
+    """Command a distinct velocity per vehicle; check the truth moved so and the states match it."""
+    v = {uid: (0.3 + 0.05 * k, (-1) ** k * 0.3) for k, uid in enumerate(st.ids)}
+    p0 = {uid: st.truth_pos(uid) for uid in st.ids}
+    st.cmd.update(v)
+    time.sleep(0.6)  # past the first-order response's transient
+    p1 = {uid: st.truth_pos(uid) for uid in st.ids}
+    time.sleep(seconds)
+    for uid in st.ids:
+        disp = st.truth_pos(uid)[:2] - p1[uid][:2]
+        want = np.array(v[uid]) * seconds
+        assert np.linalg.norm(disp - want) < 0.25 * np.linalg.norm(want) + 0.2, (uid, disp, want, st.describe())
+        assert np.linalg.norm(st.truth_pos(uid)[:2] - p0[uid][:2]) > 0.5  # it did move
+        s = st.states[uid]
+        truth = st.truth_pos(uid)
+        assert np.linalg.norm(np.array([s.x, s.y, s.z]) - truth) < 0.3, (uid, s, truth)
+        assert np.linalg.norm(np.array([s.vx, s.vy]) - np.array(v[uid])) < 0.15, (uid, s)
+        assert s.mode in ("OFFBOARD", "GUIDED") and s.armed
+
+
+def test_five_px4_vehicles_fly_follow_hover_hold_resume_and_land(tmp_path, zenoh_router):
+    st = Stack(tmp_path, zenoh_router, 5, extra="[bridge]\nend_action = \"land\"\nlost_s = 2.0\nstale_s = 0.5\n")
+    try:
+        st.publishing.set()
+        assert st.wait_phase("flying", 40), st.describe()
+        assert st.alive == set(st.ids)
+        for uid in st.ids:  # the lifecycle in order, and altitude held at the vehicle's own altitude
+            assert st.phases[uid][:8] == ["connecting", "waiting_position", "configuring", "arming", "taking_off",
+                                          "pre_offboard", "entering_offboard", "flying"], st.phases[uid]
+            alt = st.sc.altitudes()[st.index(uid)]
+            assert abs(-st.truth_pos(uid)[2] - alt) < 0.3, (uid, st.truth_pos(uid), alt)
+        n0, t0 = st.sim.stats["setpoints"], time.monotonic()
+        fly_and_check_motion(st)
+        rate = (st.sim.stats["setpoints"] - n0) / (time.monotonic() - t0) / len(st.ids)
+        assert 16.0 < rate < 24.0, rate  # the setpoint rate actually seen at the vehicles
+
+        # Guidance goes quiet: hover after stale_s, the lost action (hold) after lost_s.
+        st.publishing.clear()
+        t_quiet = time.monotonic()
+        assert st.wait_phase("hover", 2.0), st.describe()
+        t_hover = time.monotonic() - t_quiet
+        assert 0.4 < t_hover < 1.5, t_hover
+        time.sleep(0.8)
+        assert all(horiz(st.truth_vel(u)) < 0.1 for u in st.ids), [st.truth_vel(u) for u in st.ids]
+        assert st.wait_phase("failsafe", 3.0), st.describe()
+        t_lost = time.monotonic() - t_quiet
+        assert 1.8 < t_lost < 3.5, t_lost
+        assert all("lost_s" in st.status[u].detail for u in st.ids)
+        assert until(lambda: all(st.status[u].mode == "LOITER" for u in st.ids), 3.0), st.describe()
+        p_hold = {u: st.truth_pos(u) for u in st.ids}
+
+        # Setpoints back: re-entering OFFBOARD, flying, moving again.
+        st.cmd.update({u: (0.0, 0.4) for u in st.ids})
+        st.publishing.set()
+        assert st.wait_phase("flying", 5.0), st.describe()
+        for u in st.ids:
+            assert st.phases[u][-4:] == ["failsafe", "pre_offboard", "entering_offboard", "flying"], st.phases[u]
+        time.sleep(1.5)
+        assert all(st.truth_pos(u)[1] - p_hold[u][1] > 0.3 for u in st.ids)
+
+        # Controlled stop: hover, land, wait for touchdown; the tokens go.
+        rc = st.bridge.stop(timeout=40.0)
+        assert rc == 0, st.describe()
+        for u in st.ids:
+            assert st.phases[u][-2:] == ["stopping", "landed"], st.phases[u]
+            assert -st.truth_pos(u)[2] < 0.1
+        assert until(lambda: not st.alive, 2.0)
+        assert "hover 1 s, then land" in st.bridge.log_text()
+    finally:
+        st.close()
+
+
+def test_ardupilot_flavour_under_packet_loss_and_guidance_liveliness(tmp_path, zenoh_router, session_factory):
+    st = Stack(tmp_path, zenoh_router, 2, autopilot="ardupilot", extra="[bridge]\nend_action = \"hold\"\n",
+               sitl_overrides={"loss_up": 0.15, "loss_down": 0.15, "seed": 3})
+    daemon = session_factory()
+    token = daemon.liveliness().declare_token(st.keys.alive_guidance("0"))
+    try:
+        st.publishing.set()
+        assert st.wait_phase("flying", 40), st.describe()
+        assert all(st.status[u].mode == "GUIDED" for u in st.ids)
+        assert st.sim.stats["rx_dropped"] > 0 and st.sim.stats["tx_dropped"] > 0  # the loss is real
+        fly_and_check_motion(st, seconds=2.0)
+        # The daemon's liveliness goes while setpoints still flow: the lost action at once.
+        token.undeclare()
+        assert st.wait_phase("failsafe", 1.5), st.describe()
+        assert all("liveliness" in st.status[u].detail for u in st.ids)
+        assert until(lambda: all(st.status[u].mode == "LOITER" for u in st.ids), 3.0), st.describe()
+        token = daemon.liveliness().declare_token(st.keys.alive_guidance("0"))
+        assert st.wait_phase("flying", 6.0), st.describe()
+        rc = st.bridge.stop(timeout=20.0)
+        assert rc == 0 and all(st.phases[u][-1] == "stopping" for u in st.ids), st.describe()
+        assert "hold acknowledged" in st.bridge.log_text()
+    finally:
+        token.undeclare()
+        st.close()
+
+
+def test_mavsdk_backend_flies(tmp_path, zenoh_router):
+    st = Stack(tmp_path, zenoh_router, 2, bridge_args=["--backend", "mavsdk"], extra="[bridge]\nend_action = \"land\"\n")
+    try:
+        st.publishing.set()
+        assert st.wait_phase("flying", 40), st.describe()
+        n0, t0 = st.sim.stats["setpoints"], time.monotonic()
+        fly_and_check_motion(st, seconds=2.0)
+        rate = (st.sim.stats["setpoints"] - n0) / (time.monotonic() - t0) / len(st.ids)
+        assert 15.0 < rate < 30.0, rate  # MAVSDK's own 20 Hz stream
+        st.publishing.clear()
+        assert st.wait_phase("hover", 2.0), st.describe()
+        rc = st.bridge.stop(timeout=30.0)
+        assert rc == 0 and all(st.phases[u][-1] == "landed" for u in st.ids), st.describe()
+    finally:
+        st.close()
+
+
+def test_signing_refuses_unsigned_sender_and_the_bridge_flies(tmp_path, zenoh_router):
+    st = Stack(tmp_path, zenoh_router, 1, extra=f'signing_key = "{KEY_HEX}"\n[bridge]\nend_action = "hold"\n')
+    intruder = None
+    try:
+        st.publishing.set()
+        assert st.wait_phase("flying", 40), st.describe()
+        uid = st.ids[0]
+        vehicle_port = st.sim.local_ports()[0]
+        intruder = mavutil.mavlink_connection(f"udpout:127.0.0.1:{vehicle_port}", source_system=200, source_component=1)
+        before = st.sim.stats["unsigned_rejected"]
+        for _ in range(10):  # an unsigned disarm and an unsigned fast setpoint
+            intruder.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+            intruder.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, 0, 0, 0, 5.0, 5.0, 0, 0, 0, 0, 0, 0)
+            time.sleep(0.02)
+        assert until(lambda: st.sim.stats["unsigned_rejected"] >= before + 20, 2.0), st.sim.stats
+        assert st.sim.fleet.armed[0] and horiz(st.truth_vel(uid)) < 0.2
+        assert st.sim.stats["bad_signature"] == 0  # the bridge's own traffic verifies
+        fly_and_check_motion(st, seconds=1.5)
+        assert st.bridge.stop(timeout=20.0) == 0
+    finally:
+        if intruder:
+            intruder.close()
+        st.close()
+
+
+def test_vehicle_reboot_is_detected_and_recovered(tmp_path, zenoh_router):
+    # The reboot comes once the vehicle is flying (about 6 s after the stand-in starts).
+    extra = '[[sitl.faults]]\nkind = "reboot"\nat_s = 11.0\nfor_s = 1.0\n'
+    st = Stack(tmp_path, zenoh_router, 1, extra=extra)
+    try:
+        st.publishing.set()
+        assert st.wait_phase("flying", 11.0), st.describe()
+        uid = st.ids[0]
+        assert until(lambda: "waiting_position" in st.phases[uid][1:] and st.phases[uid].index("flying") < len(st.phases[uid]) - 1, 12.0), st.describe()
+        assert st.wait_phase("flying", 25.0), st.describe()
+        log_text = st.bridge.log_text()
+        assert "rebooted" in log_text or "disarmed unexpectedly" in log_text or "link_lost" in log_text, log_text[-3000:]
+        assert st.sim.fleet.armed[0] and abs(-st.truth_pos(uid)[2] - 4.0) < 0.5
+    finally:
+        st.close()
