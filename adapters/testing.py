@@ -63,7 +63,9 @@ class BridgeProcess:
 
     def __init__(self, scenario: str | Path, connect: list[str], args: list[str] | None = None,
                  verbose: bool = True, env: dict[str, str] | None = None) -> None:
-        self.cmd = [sys.executable, "-m", "guidance.cli"] + (["-v"] if verbose else []) + ["bridge", str(scenario)]
+        # adapters.cli alone (the same parser as ``swarm-guidance bridge``), so that a broken
+        # sibling subcommand cannot stop the bridge from starting.
+        self.cmd = [sys.executable, "-m", "adapters.cli"] + (["-v"] if verbose else []) + [str(scenario)]
         for ep in connect:
             self.cmd += ["--connect", ep]
         self.cmd += list(args or [])
