@@ -15,6 +15,7 @@ import sys
 # Modules that register subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "guidance.commands",  # simulate, plot, summary, scenarios
+    "sitl.cli",  # sitl
     "adapters.cli",  # bridge
     "guidance.daemon",  # daemon
 ]

@@ -335,7 +335,7 @@ class Sitl(_Section):
     """
 
     speed_up: Positive = 1.0
-    tick_hz: Positive = 100.0  # kinematics step and telemetry scheduling rate (sim Hz)
+    tick_hz: Positive = 100.0  # kinematics step and telemetry scheduling rate (wall Hz)
     heartbeat_hz: NonNegative = 1.0
     position_hz: NonNegative | None = None  # GLOBAL_POSITION_INT and LOCAL_POSITION_NED
     attitude_hz: NonNegative | None = None  # ATTITUDE

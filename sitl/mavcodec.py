@@ -1,0 +1,214 @@
+"""A small, fast MAVLink 2 framer and parser for the stand-in (and its benchmark client).
+
+Why not pymavlink's ``MAVLink`` object for every packet: the stand-in sends tens of
+thousands of packets a second for a thousand vehicles, and pymavlink builds a message
+object per packet (about 3.5 us to pack, 7 us to parse). Here a packet is one
+``struct.pack`` of a precompiled layout plus a C CRC (``fastcrc``, the same one pymavlink
+uses when it is installed), about 1 us. The message layouts (field order, struct format,
+CRC extra) are taken from pymavlink's generated dialect, so they cannot drift from it, and
+tests check every packet we build against pymavlink's own parser.
+
+Framing, MAVLink 2::
+
+    STX 0xFD | len | incompat | compat | seq | sysid | compid | msgid (3, LE) | payload | crc (2)
+    [signature: link_id (1) | timestamp (6, LE, 10 us since 2015-01-01) | sha256[:6]]
+
+MAVLink 1 (STX 0xFE, one-byte msgid) is parsed too, never sent. Payloads are sent
+untruncated (receivers accept both; the spec's zero-trimming is an optimisation).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import struct
+import time
+from dataclasses import dataclass
+from typing import Iterator
+
+import fastcrc
+from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+__all__ = ["MsgType", "msg_type", "Signer", "frame", "Packet", "parse", "verify_signature", "dialect", "signing_timestamp"]
+
+_crc16 = fastcrc.crc16.mcrf4xx
+_HDR2 = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sysid compid msgid_lo16 msgid_hi8
+_CRC = struct.Struct("<H")
+_SIGNING_EPOCH = 1420070400.0  # 2015-01-01T00:00:00Z
+MAVLINK_IFLAG_SIGNED = 0x01
+
+
+@dataclass(frozen=True)
+class MsgType:
+    """One message's layout, from pymavlink's generated dialect."""
+
+    id: int
+    name: str
+    crc_extra: int
+    layout: struct.Struct  # payload layout in wire order (fields sorted by size, extensions last)
+    fields: tuple[str, ...]  # wire-order field names
+    extra_byte: bytes  # crc_extra as one byte, appended to the CRC input
+    counts: tuple[int, ...]  # struct items per field: 1, or the array length (char arrays are 1)
+
+    def pack(self, *values) -> bytes:
+        """Payload bytes from values in wire order (arrays flattened)."""
+        return self.layout.pack(*values)
+
+    def pack_kw(self, **values) -> bytes:
+        """Payload bytes from field values by name; missing fields are zero, arrays are sequences."""
+        flat: list = []
+        for name, count in zip(self.fields, self.counts):
+            v = values.get(name)
+            if count == 1:
+                flat.append(0 if v is None else v)
+            else:
+                seq = list(v) if v is not None else []
+                flat.extend(seq + [0] * (count - len(seq)))
+        return self.layout.pack(*flat)
+
+    def unpack(self, payload: bytes) -> tuple:
+        """Values in wire order; a truncated payload is zero-padded first, as the spec says."""
+        size = self.layout.size
+        if len(payload) < size:
+            payload = payload + bytes(size - len(payload))
+        return self.layout.unpack_from(payload)
+
+    def as_dict(self, payload: bytes) -> dict:
+        """Field name -> value (arrays of numbers are left flattened; use only for simple messages)."""
+        return dict(zip(self.fields, self.unpack(payload)))
+
+
+_types: dict[int, MsgType] = {}
+
+
+def msg_type(msgid: int) -> MsgType | None:
+    """The layout of a message id in the ardupilotmega dialect (which includes common), or None."""
+    mt = _types.get(msgid)
+    if mt is None:
+        cls = dialect.mavlink_map.get(msgid)
+        if cls is None:
+            return None
+        mt = MsgType(
+            id=msgid,
+            name=cls.msgname,
+            crc_extra=cls.crc_extra,
+            layout=struct.Struct(cls.unpacker.format),
+            fields=tuple(cls.ordered_fieldnames),
+            extra_byte=bytes([cls.crc_extra]),
+            counts=tuple(1 if kind == "s" or not num else int(num)
+                         for num, kind in re.findall(r"(\d*)([a-zA-Z?])", cls.unpacker.format)),
+        )
+        if len(mt.counts) != len(mt.fields):
+            raise RuntimeError(f"cannot read the layout of {mt.name}: {cls.unpacker.format}")
+        _types[msgid] = mt
+    return mt
+
+
+def signing_timestamp(now: float | None = None) -> int:
+    """MAVLink signing time: units of 10 us since 2015-01-01 (wall clock)."""
+    return int(((time.time() if now is None else now) - _SIGNING_EPOCH) * 1e5)
+
+
+class Signer:
+    """Signs outgoing packets of one link: a 32-byte key, a link id and a rising timestamp."""
+
+    def __init__(self, key: bytes, link_id: int = 0) -> None:
+        if len(key) != 32:
+            raise ValueError("MAVLink signing key must be 32 bytes")
+        self.key = key
+        self.link_id = link_id
+        self.timestamp = 0
+
+    def signature(self, packet: bytes) -> bytes:
+        """The 13 signature bytes for a packet (header..crc, incompat flag already set)."""
+        ts = max(self.timestamp + 1, signing_timestamp())
+        self.timestamp = ts
+        tail = bytes([self.link_id]) + ts.to_bytes(6, "little")
+        return tail + hashlib.sha256(self.key + packet + tail).digest()[:6]
+
+
+def frame(mt: MsgType, payload: bytes, seq: int, sysid: int, compid: int, signer: Signer | None = None) -> bytes:
+    """A whole MAVLink 2 packet."""
+    msgid = mt.id
+    hdr = _HDR2.pack(0xFD, len(payload), MAVLINK_IFLAG_SIGNED if signer else 0, 0, seq & 0xFF, sysid, compid,
+                     msgid & 0xFFFF, msgid >> 16)
+    body = hdr + payload
+    crc = _crc16(mt.extra_byte, _crc16(body[1:]))
+    packet = body + _CRC.pack(crc)
+    if signer is not None:
+        packet += signer.signature(packet)
+    return packet
+
+
+@dataclass(slots=True)
+class Packet:
+    """One parsed packet; ``signed`` is True when it carried a signature (checked by the caller)."""
+
+    msgid: int
+    seq: int
+    sysid: int
+    compid: int
+    payload: bytes
+    signed: bool
+    raw: bytes  # the whole packet, for signature checks and logs
+    version: int
+
+
+def parse(data: bytes) -> Iterator[Packet]:
+    """Packets in one datagram, CRC-checked; bytes that do not frame a known message are skipped.
+
+    Garbage before a packet is skipped to the next start byte. A packet of an id unknown to the
+    dialect cannot be CRC-checked and is skipped, as a MAVLink router would.
+    """
+    n = len(data)
+    i = 0
+    while i < n:
+        stx = data[i]
+        if stx == 0xFD:
+            if i + 12 > n:
+                return
+            plen = data[i + 1]
+            incompat = data[i + 2]
+            signed = bool(incompat & MAVLINK_IFLAG_SIGNED)
+            end = i + 10 + plen + 2 + (13 if signed else 0)
+            if end > n:
+                return
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            mt = msg_type(msgid)
+            crc_end = i + 10 + plen
+            if mt is None or _crc16(mt.extra_byte, _crc16(data[i + 1:crc_end])) != (data[crc_end] | (data[crc_end + 1] << 8)):
+                i += 1
+                continue
+            yield Packet(msgid, data[i + 4], data[i + 5], data[i + 6], data[i + 10:crc_end], signed, data[i:end], 2)
+            i = end
+        elif stx == 0xFE:
+            if i + 8 > n:
+                return
+            plen = data[i + 1]
+            end = i + 6 + plen + 2
+            if end > n:
+                return
+            msgid = data[i + 5]
+            mt = msg_type(msgid)
+            crc_end = i + 6 + plen
+            if mt is None or _crc16(mt.extra_byte, _crc16(data[i + 1:crc_end])) != (data[crc_end] | (data[crc_end + 1] << 8)):
+                i += 1
+                continue
+            yield Packet(msgid, data[i + 2], data[i + 3], data[i + 4], data[i + 6:crc_end], False, data[i:end], 1)
+            i = end
+        else:
+            nxt = [p for p in (data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)) if p >= 0]
+            if not nxt:
+                return
+            i = min(nxt)
+
+
+def verify_signature(packet: Packet, key: bytes) -> tuple[bool, int, int]:
+    """(valid, link_id, timestamp) of a signed MAVLink 2 packet under ``key``."""
+    raw = packet.raw
+    if not packet.signed or len(raw) < 13:
+        return False, -1, -1
+    body, tail = raw[:-6], raw[-13:-6]
+    sig = raw[-6:]
+    ok = hashlib.sha256(key + body).digest()[:6] == sig
+    return ok, tail[0], int.from_bytes(tail[1:7], "little")

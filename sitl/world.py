@@ -1,0 +1,209 @@
+"""The world: the scenario's target and obstacles, moving, published over Zenoh.
+
+:class:`World` publishes, at ``rate_hz`` (default ``[rates].world_hz``)::
+
+    {prefix}/target          wire.Target         position, velocity, scenario time st
+    {prefix}/obstacle/{name} wire.ObstacleState  per obstacle, with its radius
+    {prefix}/world           wire.WorldStatus    st, running, duration_s
+
+each put with ``encoding=wire.encoding_of(Type)`` and ``t`` = wall clock (Unix s).
+
+The scenario clock ``st`` runs from 0 to ``duration_s``; after that the world keeps
+publishing the final state with ``running=False``. With ``hold_until_flying`` it stays at
+``st = 0`` (``running=False``) until every UAV id's ``{prefix}/status/{id}``
+(wire.VehicleStatus, from the bridge) has reported ``phase == "flying"``; then the clock
+starts and is never held again.
+
+Motion comes from :func:`guidance.motion.build_trajectory` of the scenario's sections, or
+from Trajectory objects passed in (replayed tracks take the same path)::
+
+    World(scenario, session, target=Sampled(t, pos, vel), obstacles={"obstacle": track})
+
+Use it in-process (``start()`` runs a thread, ``stop()`` joins it, ``publish(st)`` sends
+one round) or through ``swarm-guidance sitl`` (on by default, ``--no-world`` off).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Callable, Mapping
+
+import zenoh
+
+from guidance import wire
+from guidance.motion import Trajectory, build_trajectory
+from guidance.scenario import Scenario
+
+__all__ = ["World"]
+
+log = logging.getLogger("sitl.world")
+
+
+class World:
+    """Target and obstacle publisher with a scenario clock (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : the loaded scenario (prefix, uav ids, duration, obstacles, world rate).
+    session : an open zenoh.Session; the caller owns and closes it.
+    hold_until_flying : hold st at 0 until every UAV's status reports phase "flying".
+    target, obstacles : Trajectory overrides; ``obstacles`` maps obstacle name to its
+        Trajectory (radius still from the scenario) or to ``(radius_m, Trajectory)``.
+    rate_hz : publication rate (wall Hz); default ``scenario.rates.world_hz``.
+    speed_up : scenario seconds per wall second.
+    clock : a monotonic time source in seconds (default time.monotonic).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        *,
+        hold_until_flying: bool = False,
+        target: Trajectory | None = None,
+        obstacles: Mapping[str, Trajectory | tuple[float, Trajectory]] | None = None,
+        rate_hz: float | None = None,
+        speed_up: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        uav_ids: list[int] | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.keys = wire.Keys(scenario.prefix)
+        self.duration_s = scenario.run.duration_s
+        self.rate_hz = rate_hz or scenario.rates.world_hz
+        self.speed_up = speed_up
+        self.clock = clock
+        self.target = target or build_trajectory(scenario.target, scenario)
+        given = dict(obstacles or {})
+        self.obstacles: list[tuple[str, float, Trajectory]] = []
+        for spec in scenario.obstacles:
+            item = given.pop(spec.name, None)
+            if item is None:
+                self.obstacles.append((spec.name, spec.radius_m, build_trajectory(spec.motion, scenario)))
+            elif isinstance(item, tuple):
+                self.obstacles.append((spec.name, float(item[0]), item[1]))
+            else:
+                self.obstacles.append((spec.name, spec.radius_m, item))
+        for name, item in given.items():  # replayed obstacles that the scenario does not list
+            if not isinstance(item, tuple):
+                raise ValueError(f"obstacle {name!r} is not in the scenario: pass (radius_m, trajectory)")
+            self.obstacles.append((name, float(item[0]), item[1]))
+        self.hold_until_flying = hold_until_flying
+        self.uav_ids = list(uav_ids if uav_ids is not None else scenario.uav_ids())
+        self._phases: dict[int, str] = {}
+        self._lock = threading.Lock()
+        self._t0: float | None = None if hold_until_flying else None
+        self._started = not hold_until_flying
+        self.published = 0
+        self._session = session
+        enc = wire.encoding_of
+        self._pub_target = session.declare_publisher(self.keys.target, encoding=enc(wire.Target))
+        self._pub_obstacles = [session.declare_publisher(self.keys.obstacle(name), encoding=enc(wire.ObstacleState))
+                               for name, _, _ in self.obstacles]
+        self._pub_world = session.declare_publisher(self.keys.world, encoding=enc(wire.WorldStatus))
+        self._sub = None
+        if hold_until_flying:
+            # A callback that only stores the latest phase: never stalls the session (zenoh-facts.md).
+            self._sub = session.declare_subscriber(self.keys.status("*"), self._on_status)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._closed = False
+
+    # ------------------------------------------------------------------ clock
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            st = wire.decode(sample.payload.to_bytes(), wire.VehicleStatus)
+        except wire.WireError as exc:
+            log.debug("dropped status on %s: %s", sample.key_expr, exc)
+            return
+        with self._lock:
+            self._phases[st.id] = st.phase
+
+    def flying(self) -> set[int]:
+        """UAV ids whose latest status phase is "flying"."""
+        with self._lock:
+            return {i for i, ph in self._phases.items() if ph == "flying"}
+
+    def scenario_time(self) -> tuple[float, bool]:
+        """(st, running) now; starts the clock once every UAV is flying (hold mode)."""
+        now = self.clock()
+        if self._t0 is None:
+            if self._started or set(self.uav_ids) <= self.flying():
+                self._started = True
+                self._t0 = now
+                log.info("world clock started")
+            else:
+                return 0.0, False
+        st = (now - self._t0) * self.speed_up
+        if st >= self.duration_s:
+            return self.duration_s, False
+        return st, True
+
+    # ------------------------------------------------------------------ publishing
+    def messages(self, st: float, running: bool, t: float | None = None
+                 ) -> tuple[wire.Target, list[wire.ObstacleState], wire.WorldStatus]:
+        """The payloads of one round at scenario time st (pure: no I/O)."""
+        t = time.time() if t is None else t
+        tp, tv = self.target.at(st)
+        target = wire.Target(t=t, x=float(tp[0]), y=float(tp[1]), vx=float(tv[0]), vy=float(tv[1]), st=st)
+        obs = []
+        for name, radius, traj in self.obstacles:
+            p, v = traj.at(st)
+            obs.append(wire.ObstacleState(t=t, name=name, x=float(p[0]), y=float(p[1]), vx=float(v[0]), vy=float(v[1]),
+                                          radius=radius, st=st))
+        return target, obs, wire.WorldStatus(t=t, st=st, running=running, duration_s=self.duration_s)
+
+    def publish(self, st: float | None = None, running: bool | None = None) -> float:
+        """Publish one round (at the clock's st unless given); returns st."""
+        if st is None:
+            st, running = self.scenario_time()
+        target, obs, status = self.messages(st, bool(running))
+        self._pub_target.put(wire.encode(target))
+        for pub, o in zip(self._pub_obstacles, obs):
+            pub.put(wire.encode(o))
+        self._pub_world.put(wire.encode(status))
+        self.published += 1
+        return st
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Publish at rate_hz until ``stop`` is set (or stop() is called)."""
+        stop = stop or self._stop
+        period = 1.0 / self.rate_hz
+        nxt = time.monotonic()
+        while not stop.is_set() and not self._stop.is_set():
+            self.publish()
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay < 0:
+                nxt = time.monotonic()
+                delay = 0
+            stop.wait(delay)
+
+    def start(self) -> "World":
+        self._thread = threading.Thread(target=self.run, name="sitl-world", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread and undeclare the publishers (the session stays open)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+        if self._closed:
+            return
+        self._closed = True
+        for p in [self._pub_target, self._pub_world, *self._pub_obstacles]:
+            p.undeclare()
+        self._pub_obstacles = []
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+    def __enter__(self) -> "World":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
