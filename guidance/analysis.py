@@ -95,8 +95,10 @@ def series_from_log(runlog: RunLog) -> RunSeries:
         # Held at t = 0 before the scenario clock starts: keep only the last held sample.
         started = st > 0
         first = int(np.argmax(started)) if started.any() else len(st)
+        # Held at the end once the scenario is over: keep only the first sample at the end.
+        last = int(np.argmax(st >= st.max()))
         keep = np.zeros(len(st), dtype=bool)
-        keep[max(first - 1, 0):] = True
+        keep[max(first - 1, 0):last + 1] = True
         tg, t_axis = tg[keep], st[keep]
     else:
         t_axis = tg[:, 0] - tg[0, 0]

@@ -1,0 +1,364 @@
+"""``swarm-guidance up [SCENARIO]``: the whole stack, locally, under one supervisor.
+
+The parts run as separate processes, as a user would deploy them, and form one Zenoh
+network on loopback: the supervisor opens a Zenoh router in its own process on a free
+port, and every part connects to it as a client. Started in this order:
+
+1. ``record``  every sample of ``{prefix}/**`` to the run log;
+2. ``sitl``    the stand-in vehicles (UDP ports chosen free) and the world, which holds
+               the target and obstacles at their t = 0 states until every UAV flies;
+3. ``daemon``  the guidance law at ``rates.guidance_hz``;
+4. ``bridge``  one MAVLink link per vehicle: take off, enter OFFBOARD/GUIDED, fly.
+
+While it runs, a live status shows the scenario clock, vehicles per lifecycle phase,
+minimum separation and obstacle clearance so far, mean distance to the target and the
+daemon's tick time. When the scenario ends (or on Ctrl-C, or when a part dies) the parts
+stop in order: the bridge first (its controlled stop lands the vehicles), then the
+daemon, the stand-in and the recorder. Then the run log is summarised and plotted like a
+``simulate`` run. Exit status: 0 passed (or no criteria), 1 criteria failed, 3 a part
+crashed or the stack never came up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from guidance import wire
+from guidance.analysis import clearances, pairwise_min
+from guidance.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from guidance.zenoh_session import free_tcp_port, router_config
+
+log = logging.getLogger("guidance.up")
+
+# Exit codes
+PASSED, FAILED_CRITERIA, PART_FAILED = 0, 1, 3
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="run the whole stack locally: stand-in, bridge, world, daemon, recorder",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help=f"scenario (default {DEFAULT_SCENARIO})")
+    p.add_argument("--count", type=int, metavar="N", help="override the swarm size")
+    p.add_argument("--out", metavar="DIR", help="where the run log, plot, summary and part logs go "
+                                               "(default runs/<scenario>-up)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+    p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="flavour of every vehicle")
+    p.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="bridge back end")
+    p.add_argument("--speed-up", type=float, metavar="X", help="stand-in clock speed-up (default 1)")
+    p.add_argument("--bringup-timeout", type=float, default=60.0, metavar="S",
+                   help="give up if the vehicles are not all flying after S seconds (default 60)")
+    p.add_argument("--no-status", action="store_true", help="no live status view (log lines instead)")
+    p.set_defaults(func=cmd_up)
+
+
+@dataclass
+class Part:
+    """One child process of the stack, with its log file."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    expected_exit: bool = False
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        log.info("started %s (pid %d): %s", self.name, self.proc.pid, " ".join(self.argv[3:]))
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def stop(self, timeout_s: float) -> int | None:
+        """SIGTERM (a controlled stop), then SIGKILL after ``timeout_s``; only our own PID."""
+        if self.proc is None:
+            return None
+        self.expected_exit = True
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                log.error("%s did not stop within %.0f s: killing pid %d", self.name, timeout_s, self.proc.pid)
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log.close()
+        rc = self.proc.returncode
+        log.info("%s stopped (exit %s)", self.name, rc)
+        return rc
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class LiveView:
+    """What the status line shows, fed by Zenoh callbacks that only store the latest sample."""
+
+    scenario: Scenario
+    phases: dict[int, str] = field(default_factory=dict)
+    states: dict[int, tuple[float, float]] = field(default_factory=dict)
+    target: tuple[float, float] | None = None
+    obstacles: dict[str, tuple[float, float, float, float, float]] = field(default_factory=dict)
+    world_st: float = 0.0
+    world_running: bool = False
+    world_started: bool = False
+    tick_p50_ms: float | None = None
+    tick_p99_ms: float | None = None
+    min_sep: float = math.inf
+    min_clear: float = math.inf
+    mean_dist: float | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_status(self, s: zenoh.Sample) -> None:
+        try:
+            m = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
+        except wire.WireError:
+            return
+        self.phases[m.id] = m.phase
+
+    def on_state(self, s: zenoh.Sample) -> None:
+        try:
+            m = wire.decode(s.payload.to_bytes(), wire.UavState)
+        except wire.WireError:
+            return
+        self.states[m.id] = (m.x, m.y)
+
+    def on_target(self, s: zenoh.Sample) -> None:
+        try:
+            m = wire.decode(s.payload.to_bytes(), wire.Target)
+        except wire.WireError:
+            return
+        self.target = (m.x, m.y)
+
+    def on_obstacle(self, s: zenoh.Sample) -> None:
+        try:
+            m = wire.decode(s.payload.to_bytes(), wire.ObstacleState)
+        except wire.WireError:
+            return
+        self.obstacles[m.name] = (m.x, m.y, m.vx, m.vy, m.radius)
+
+    def on_world(self, s: zenoh.Sample) -> None:
+        try:
+            m = wire.decode(s.payload.to_bytes(), wire.WorldStatus)
+        except wire.WireError:
+            return
+        self.world_st, self.world_running = m.st, m.running
+        self.world_started = self.world_started or m.running
+
+    def on_metrics(self, s: zenoh.Sample) -> None:
+        try:
+            m = wire.decode(s.payload.to_bytes(), wire.Metrics)
+        except wire.WireError:
+            return
+        if m.part == "guidance":
+            p50, p99 = m.values.get("tick_p50_s"), m.values.get("tick_p99_s")
+            if isinstance(p50, (int, float)) and isinstance(p99, (int, float)):
+                self.tick_p50_ms, self.tick_p99_ms = 1e3 * p50, 1e3 * p99
+
+    def update_extrema(self) -> None:
+        """Fold the latest states into the running minima (only while the scenario clock runs)."""
+        if not self.states:
+            return
+        q = np.array(list(self.states.values()))
+        if self.target is not None:
+            self.mean_dist = float(np.mean(np.hypot(*(q - np.array(self.target)).T)))
+        if not self.world_running:
+            return
+        self.min_sep = min(self.min_sep, pairwise_min(q))
+        if self.obstacles:
+            self.min_clear = min(self.min_clear, float(clearances(q, np.array(list(self.obstacles.values()))).min()))
+
+    def line(self) -> str:
+        phases = Counter(self.phases.values())
+        phase_text = " ".join(f"{k}:{v}" for k, v in sorted(phases.items())) or "waiting for vehicles"
+        clock = f"t={self.world_st:6.2f}/{self.scenario.run.duration_s:.1f}s" + ("" if self.world_running else
+                                                                                  " (held)" if not self.world_started else " (done)")
+
+        def m(x: float | None) -> str:
+            return "-" if x is None or math.isinf(x) else f"{x:.3f}m"
+
+        tick = "-" if self.tick_p50_ms is None else f"{self.tick_p50_ms:.2f}/{self.tick_p99_ms:.2f}ms"
+        return (f"{clock} | {phase_text} | min sep {m(self.min_sep)} | min clear {m(self.min_clear)} | "
+                f"mean dist {m(self.mean_dist)} | tick p50/p99 {tick}")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "guidance.cli", *args]
+
+
+def _free_udp_base(n: int) -> int:
+    from sitl.testing import free_udp_base
+
+    return free_udp_base(n)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from guidance.analysis import series_from_log, summarize
+    from guidance.commands import format_summary
+    from guidance.plot import plot_run
+    from guidance.runlog import read_run_log
+
+    sc = load_scenario(args.scenario, count=args.count)
+    out_dir = Path(args.out or f"runs/{sc.name}-up")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run_log = out_dir / "run.mcap"
+    scenario_arg = sc.path
+    count = ["--count", str(sc.count)]
+
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    zenoh_args = ["--mode", "client", "--connect", endpoint]
+    udp_base = _free_udp_base(sc.count)
+    vehicles = []
+    for i, uid in enumerate(sc.uav_ids()):
+        vehicles += ["--vehicle", f"{uid}=udpin:127.0.0.1:{udp_base + i}"]
+
+    sitl_args = ["--port-base", str(udp_base), "--hold-until-flying"]
+    if args.autopilot:
+        sitl_args += ["--autopilot", args.autopilot]
+    if args.speed_up:
+        sitl_args += ["--speed-up", str(args.speed_up)]
+    bridge_args = ["--only-listed", *vehicles]
+    if args.backend:
+        bridge_args += ["--backend", args.backend]
+
+    parts = {
+        "record": Part("record", _cli("-q", "record", scenario_arg, "--out", str(run_log), *zenoh_args),
+                       out_dir / "record.log"),
+        "sitl": Part("sitl", _cli("sitl", scenario_arg, *count, *sitl_args, *zenoh_args), out_dir / "sitl.log"),
+        "daemon": Part("daemon", _cli("daemon", scenario_arg, *count, *zenoh_args), out_dir / "daemon.log"),
+        "bridge": Part("bridge", _cli("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
+                       out_dir / "bridge.log"),
+    }
+
+    stop = threading.Event()
+    interrupted = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        interrupted.append(signum)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    view = LiveView(sc)
+    keys = wire.Keys(sc.prefix)
+    failure: str | None = None
+    try:
+        with zenoh.open(router_config([endpoint])) as session:
+            subs = [
+                session.declare_subscriber(f"{sc.prefix}/status/*", view.on_status),
+                session.declare_subscriber(f"{sc.prefix}/state/*", view.on_state),
+                session.declare_subscriber(keys.target, view.on_target),
+                session.declare_subscriber(f"{sc.prefix}/obstacle/*", view.on_obstacle),
+                session.declare_subscriber(keys.world, view.on_world),
+                session.declare_subscriber(f"{sc.prefix}/metrics/**", view.on_metrics),
+            ]
+            log.info("Zenoh router on %s; run directory %s", endpoint, out_dir)
+            for name in ("record", "sitl", "daemon", "bridge"):
+                parts[name].start()
+                if name == "record":
+                    time.sleep(0.5)  # let the recorder subscribe before anything is published
+            failure = _supervise(parts, view, sc, stop, args)
+            _shutdown(parts)
+            for s in subs:
+                s.undeclare()
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        for part in parts.values():
+            if part.returncode is None and part.proc is not None:
+                part.stop(5)
+
+    crashed = [p.name for p in parts.values() if p.returncode not in (0, None, -signal.SIGTERM)]
+    if crashed and failure is None:
+        failure = f"{', '.join(crashed)} exited with an error"
+    summary: dict = {"scenario": sc.name, "run_log": str(run_log)}
+    try:
+        runlog = read_run_log(run_log)
+        series = series_from_log(runlog)
+        summary.update(summarize(series, sc.criteria, sc.run.capture_radius_m))
+        plot = out_dir / "plot.png"
+        plot_run(series, plot, title=f"{sc.name} (up: live stack)", r=sc.law.r, rho0=sc.law.rho0)
+        summary["plot"] = str(plot)
+    except (OSError, ValueError) as exc:
+        failure = failure or f"no usable run log: {exc}"
+    summary["failure"] = failure
+    summary["interrupted"] = bool(interrupted)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    elif "final_distance_m" in summary:
+        print(format_summary(summary, sc.name))
+        print(f"  run log               {run_log}\n  plot                  {summary.get('plot')}")
+    if failure:
+        print(f"swarm-guidance up: {failure} (part logs in {out_dir})", file=sys.stderr)
+        for p in parts.values():
+            if p.name in crashed:
+                print(f"--- {p.name} log tail:\n{p.tail()}", file=sys.stderr)
+        return PART_FAILED
+    return FAILED_CRITERIA if summary.get("passed") is False else PASSED
+
+
+def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threading.Event,
+               args: argparse.Namespace) -> str | None:
+    """Watch the run until the scenario ends, a part dies, bring-up times out, or a signal."""
+    live = None
+    if not args.no_status and sys.stderr.isatty():
+        from rich.console import Console
+        from rich.live import Live
+
+        live = Live(console=Console(stderr=True), refresh_per_second=4, transient=False)
+        live.start()
+    started = time.monotonic()
+    last_line = 0.0
+    speed_up = args.speed_up or sc.sitl.speed_up
+    try:
+        while not stop.wait(0.25):
+            view.update_extrema()
+            now = time.monotonic()
+            if live is not None:
+                live.update(view.line())
+            elif now - last_line >= 5.0:
+                log.info("%s", view.line())
+                last_line = now
+            for p in parts.values():
+                if p.returncode is not None:
+                    return f"{p.name} exited unexpectedly (exit {p.returncode})"
+            if not view.world_started and now - started > args.bringup_timeout:
+                return (f"the vehicles were not all flying after {args.bringup_timeout:.0f} s "
+                        f"(phases: {dict(Counter(view.phases.values()))})")
+            if view.world_started and not view.world_running:
+                log.info("scenario finished at t = %.2f s", view.world_st)
+                return None
+            if view.world_started and now - started > args.bringup_timeout + sc.run.duration_s / speed_up + 30:
+                return "the scenario clock did not finish in time"
+        return None  # interrupted: stop in order all the same
+    finally:
+        if live is not None:
+            live.update(view.line())
+            live.stop()
+
+
+def _shutdown(parts: dict[str, Part]) -> None:
+    """Stop in order: bridge (lands the vehicles), daemon, stand-in, recorder."""
+    for name, timeout in (("bridge", 60.0), ("daemon", 10.0), ("sitl", 10.0), ("record", 10.0)):
+        parts[name].stop(timeout)
