@@ -198,7 +198,7 @@ def read_run_log(path: str | Path) -> RunLog:
             raise RunLogError(f"{path}: not an MCAP run log (bad magic bytes)")
         f.seek(0)
         try:
-            for record in StreamReader(f, record_size_limit=1 << 30).records:
+            for record in StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records:
                 if isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message):
