@@ -182,3 +182,7 @@ def test_live_daemon_run_recorded_then_checked(tmp_path: Path) -> None:
     assert report.compared >= 3 * 25, report.lines()
     assert report.differences == 0, "\n".join(report.lines())
     assert report.max_diff_mps < 1e-9
+    # And it is not blind: the same recording against another gain differs at once.
+    other = msgspec.structs.replace(sc, law=msgspec.structs.replace(sc.law, xi1=3.0))
+    changed = check_run(rl, other)
+    assert changed.differences > 0.9 * changed.compared
