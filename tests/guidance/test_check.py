@@ -185,4 +185,4 @@ def test_live_daemon_run_recorded_then_checked(tmp_path: Path) -> None:
     # And it is not blind: the same recording against another gain differs at once.
     other = msgspec.structs.replace(sc, law=msgspec.structs.replace(sc.law, xi1=3.0))
     changed = check_run(rl, other)
-    assert changed.differences > 0.9 * changed.compared
+    assert changed.differences > 0.5 * changed.compared  # (repelling setpoints do not depend on xi1)
