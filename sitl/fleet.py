@@ -29,6 +29,7 @@ __all__ = ["Fleet", "LANDED_ON_GROUND", "LANDED_IN_AIR", "LANDED_TAKEOFF", "LAND
 
 G = 9.80665
 KP_POS = 1.0  # 1/s, position loop gain (hold, position setpoints, takeoff/land lateral hold)
+KP_ALT = 2.0  # 1/s, altitude loop gain of takeoff (a climb at climb_rate, then a short flare)
 YAW_RATE_MAX = 2.0  # rad/s toward a commanded yaw
 TAKEOFF_DONE_M = 0.1  # within this of the takeoff altitude, takeoff is complete
 RTL_ARRIVED_M = 0.5
@@ -149,7 +150,7 @@ class Fleet:
                 v_sp[body, 1] = s[body] * self.sp_vel[body, 0] + c[body] * self.sp_vel[body, 1]
             u = np.where(ff[:, None], np.where((self.sp_kind == SP_VEL)[:, None], v_sp, u + v_sp), u)
         tko = mode == Mode.TAKEOFF
-        u[tko, 2] = KP_POS * (self.takeoff_z[tko] - pos[tko, 2])
+        u[tko, 2] = KP_ALT * (self.takeoff_z[tko] - pos[tko, 2])
         land = mode == Mode.LAND
         u[land, 2] = p["land_speed"][land]
         # Limits: horizontal speed, climb and descent rates.

@@ -87,6 +87,7 @@ MT_CMD_INT = msg_type(75)
 # SYS_STATUS sensor bits: gyro, accel, mag, baro, GPS, AHRS, prearm check.
 SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x200000 | 0x10000000
 SENSOR_GPS = 0x20
+HEALTH_ALL = 0x3FFFFFFF
 SENSOR_PREARM = 0x10000000
 CAPABILITIES = 2 | 8 | 128 | 8192  # PARAM_FLOAT, COMMAND_INT, SET_POSITION_TARGET_LOCAL_NED, MAVLINK2
 SW_VERSION = {0: (1 << 24) | (15 << 16) | (0 << 8) | 255, 1: (4 << 24) | (5 << 16) | (0 << 8) | 255}
@@ -167,7 +168,8 @@ class SitlConfig:
             speed_up=s.speed_up,
             tick_hz=s.tick_hz,
             rates_hz=rates,
-            signing_key=parse_key(key_hex, scenario.path or scenario.name) if key_hex else None,
+            signing_key=(key_hex if isinstance(key_hex, bytes) else parse_key(key_hex, scenario.path or scenario.name))
+            if key_hex else None,
             loss_up=s.loss_up,
             loss_down=s.loss_down,
             latency_s=s.latency_ms / 1000.0,
@@ -453,6 +455,8 @@ class Simulator:
         now = self.sim_now
         idx = np.asarray(idx, dtype=np.int64)
         self.silent_until[idx] = np.maximum(self.silent_until[idx], now + down_s)
+        for i in idx.tolist():
+            self.silent_l[i] = down_s > 0
         f.armed[idx] = False
         f.mode[idx] = Mode.IDLE
         f.mode_code[idx] = 0
@@ -613,7 +617,9 @@ class Simulator:
         self._emit(i, MT[0], MT[0].layout.pack(custom, 2, ap.FLAVOURS[self.cfg.flavours[i]].autopilot, base, status, 3))
 
     def _sys_status(self, i: int) -> None:
-        health = SENSORS if self.gps_ok_l[i] else SENSORS & ~SENSOR_GPS & ~SENSOR_PREARM
+        # Health bits of sensors that are not present are set too (nothing is failing there), so
+        # that a GCS does not read a missing geofence as a breach.
+        health = HEALTH_ALL if self.gps_ok_l[i] else HEALTH_ALL & ~SENSOR_GPS & ~SENSOR_PREARM
         self._emit(i, MT[1], MT[1].pack_kw(onboard_control_sensors_present=SENSORS, onboard_control_sensors_enabled=SENSORS,
                                            onboard_control_sensors_health=health, load=200, voltage_battery=16200,
                                            current_battery=-1, battery_remaining=100))
@@ -725,8 +731,11 @@ class Simulator:
                 self._last_reject_text[i] = self.sim_now
                 self._statustext(i, 4, f"setpoint rejected: frame {frame_} type_mask 0x{mask:04X}")
             return
-        if self.flavour_l[i] == 1 and f.mode[i] != Mode.EXTERNAL:
-            return  # ArduPilot ignores targets outside GUIDED
+        if self.flavour_l[i] == 1:
+            if f.mode[i] == Mode.TAKEOFF:
+                f.mode[i] = Mode.EXTERNAL  # a GUIDED target ends the GUIDED takeoff, as on ArduPilot
+            elif f.mode[i] != Mode.EXTERNAL:
+                return  # ArduPilot ignores targets outside GUIDED
         self.stats["setpoints"] += 1
         f.sp_kind[i] = kind
         f.sp_body[i] = frame_ == 8
