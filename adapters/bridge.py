@@ -146,6 +146,7 @@ class VehicleBridge:
         self._next_status = time.monotonic() + 1.0
 
     def _on_change(self, old: str, new: str, detail: str) -> None:
+        self.link.cancel_pending()
         self._pending, self._attempt, self._attempt_t, self._last_result, self._step = None, 0, 0.0, "", ""
         self._not_external_since = None
         self.publish_status()
@@ -265,7 +266,9 @@ class VehicleBridge:
 
     def _phase_configuring(self, now: float) -> None:
         p = self._pending
-        r = self._command(now, lambda: self.link.prepare_takeoff(self.takeoff_rel), bool(p and p.ok), "set take-off altitude")
+        # ArduPilot's preparation is the switch to GUIDED, which the heartbeat confirms even if the ACK is lost.
+        seen = self.link.telem.autopilot == "ardupilot" and self.link.telem.external and self._attempt > 0
+        r = self._command(now, lambda: self.link.prepare_takeoff(self.takeoff_rel), bool(p and p.ok) or seen, "set take-off altitude")
         if r == "ok":
             self.lc.to("arming")
         elif r:
@@ -282,7 +285,9 @@ class VehicleBridge:
         t = self.link.telem
         if self._step != "climbing":
             p = self._pending
-            r = self._command(now, lambda: self.link.takeoff(self.takeoff_rel), bool(p and p.ok), "take-off")
+            # A climb confirms the take-off too: its ACK may be lost, and a resend to a climbing vehicle is refused.
+            climbing = t.rel_alt_m > min(0.3, 0.5 * self.takeoff_rel)
+            r = self._command(now, lambda: self.link.takeoff(self.takeoff_rel), bool(p and p.ok) or climbing, "take-off")
             if r == "ok":
                 self._step = "climbing"
             elif r:

@@ -112,6 +112,9 @@ class Link:
     def start_external(self) -> Pending: raise NotImplementedError
     def end_action(self, kind: str) -> Pending: raise NotImplementedError
     def send_velocity(self, vn: float, ve: float, vd: float) -> None: raise NotImplementedError
+    def cancel_pending(self) -> None:
+        """Forget commands still being resent: the bridge moved on (a late resend could undo the next step)."""
+
     def stop_streaming(self) -> None:
         """Stop any stream the library runs by itself (no-op for pymavlink)."""
 

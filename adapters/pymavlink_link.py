@@ -241,6 +241,14 @@ class PymavlinkLink(Link):
         self.service(time.monotonic())
         return p
 
+    def cancel_pending(self) -> None:
+        for cmd in self._cmds.values():
+            cmd.pending.resolve(False, "CANCELLED")
+        for pending, *_ in self._params.values():
+            pending.resolve(False, "CANCELLED")
+        self._cmds.clear()
+        self._params.clear()
+
     def _nan(self) -> float:
         return NAN if self.telem.autopilot == "px4" else 0.0
 

@@ -31,7 +31,7 @@ name = "{name}"
 duration_s = 60.0
 [swarm]
 count = {count}
-altitude_m = 4.0
+altitude_m = 2.5
 altitude_step_m = 0.5
 placement = {{ kind = "grid", spacing_m = 3.0 }}
 [target]

@@ -1,7 +1,7 @@
 """The bridge against the real stand-in: real UDP MAVLink, a real bridge subprocess, real Zenoh.
 
 Tolerances (stated): a state on Zenoh is within 0.3 m of the stand-in's truth at the same
-instant (telemetry period 0.1 s + link latency at up to 0.6 m/s); a commanded displacement
+instant (0.3 m, plus speed x the state's age when packets are lost); a commanded displacement
 over T seconds is v T within 25% + 0.2 m (the stand-in's first-order response, tau 0.3 s);
 the setpoint rate at the vehicle is 20 Hz within 20%.
 """
@@ -49,7 +49,9 @@ def fly_and_check_motion(st: Stack, seconds: float = 2.5) -> None:
         assert np.linalg.norm(st.truth_pos(uid)[:2] - p0[uid][:2]) > 0.5  # it did move
         s = st.states[uid]
         truth = st.truth_pos(uid)
-        assert np.linalg.norm(np.array([s.x, s.y, s.z]) - truth) < 0.3, (uid, s, truth)
+        age = time.time() - s.rx_t  # under packet loss the latest state may be a few periods old
+        assert age < 1.0, (uid, age)
+        assert np.linalg.norm(np.array([s.x, s.y, s.z]) - truth) < 0.3 + np.linalg.norm(v[uid]) * age, (uid, s, truth, age)
         assert np.linalg.norm(np.array([s.vx, s.vy]) - np.array(v[uid])) < 0.15, (uid, s)
         assert s.mode in ("OFFBOARD", "GUIDED") and s.armed
 
@@ -176,16 +178,16 @@ def test_signing_refuses_unsigned_sender_and_the_bridge_flies(tmp_path, zenoh_ro
 
 def test_vehicle_reboot_is_detected_and_recovered(tmp_path, zenoh_router):
     # The reboot comes once the vehicle is flying (about 6 s after the stand-in starts).
-    extra = '[[sitl.faults]]\nkind = "reboot"\nat_s = 11.0\nfor_s = 1.0\n'
+    extra = '[[sitl.faults]]\nkind = "reboot"\nat_s = 8.0\nfor_s = 1.0\n'
     st = Stack(tmp_path, zenoh_router, 1, extra=extra)
     try:
         st.publishing.set()
-        assert st.wait_phase("flying", 11.0), st.describe()
+        assert st.wait_phase("flying", 8.0), st.describe()
         uid = st.ids[0]
         assert until(lambda: "waiting_position" in st.phases[uid][1:] and st.phases[uid].index("flying") < len(st.phases[uid]) - 1, 12.0), st.describe()
         assert st.wait_phase("flying", 25.0), st.describe()
         log_text = st.bridge.log_text()
         assert "rebooted" in log_text or "disarmed unexpectedly" in log_text or "link_lost" in log_text, log_text[-3000:]
-        assert st.sim.fleet.armed[0] and abs(-st.truth_pos(uid)[2] - 4.0) < 0.5
+        assert st.sim.fleet.armed[0] and abs(-st.truth_pos(uid)[2] - 2.5) < 0.5
     finally:
         st.close()
