@@ -379,3 +379,28 @@ def test_simulate_with_a_bad_track_is_a_clear_error(tmp_path: Path) -> None:
     assert p.returncode == 2
     assert "Traceback" not in p.stderr
     assert f"{tmp_path / 't.csv'}: line 1: column 3 'q' is not a known column" in p.stderr
+
+
+def test_stand_in_tlog_replays_as_tracks(tmp_path: Path) -> None:
+    """The stand-in's own .tlog (`sitl --tlog`): each vehicle's GLOBAL_POSITION_INT as a track.
+
+    The vehicles stay on the ground at their placement, so the truth is the scenario's start
+    positions; tolerance: lat/lon quantisation (int 1e-7 deg: 1.1 cm north, 0.75 cm east).
+    """
+    import time
+
+    from sitl.testing import sitl_process
+
+    sc = load_scenario("paper-4.2a")
+    tlog = tmp_path / "sitl.tlog"
+    with sitl_process("paper-4.2a", args=["--tlog", str(tlog)]):
+        time.sleep(1.5)  # the stand-in buffers its tlog; it is complete once the child has exited
+    truth = sc.initial_positions()
+    with pytest.raises(TrackError, match="several systems"):
+        load_track(TrackMotion(file=str(tlog)), scenario=sc)
+    for k, sysid in enumerate(sc.uav_ids()):
+        tr = load_track(TrackMotion(file=str(tlog), sysid=sysid), scenario=sc)
+        assert tr.report.samples_used >= 10
+        p, v = tr.trajectory.at(np.linspace(0, tr.trajectory.t[-1], 20))
+        assert np.abs(p - truth[k]).max() < POS_TOL_INT, (sysid, p[0], truth[k])
+        assert np.abs(v).max() < VEL_TOL_RECORDED
