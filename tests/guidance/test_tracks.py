@@ -350,10 +350,10 @@ def test_csv_and_geodetic_csv_tracks_drive_simulate(tmp_path: Path) -> None:
     (tmp_path / "geo.csv").write_text("t,lat,lon,alt\n" + "".join(
         f"{t},{g[0]:.17g},{g[1]:.17g},{g[2]:.17g}\n" for t, g in zip(a[:, 0], geo)))
     text = src.read_text().replace('name = "track-csv"', 'name = "track-geo"').replace(
-        'file = "tracks/target-s-curve.csv"', 'file = "geo.csv"').replace("duration_s = 12.0", "duration_s = 6.0")
+        'file = "tracks/target-s-curve.csv"', 'file = "geo.csv"').replace("duration_s = 12.0", "duration_s = 6.0").replace("dt_s = 0.002", "dt_s = 0.005")
     (tmp_path / "track-geo.toml").write_text(text)
     # Both through the real CLI; a shorter run of the shipped scenario keeps the test fast.
-    short = src.read_text().replace("duration_s = 12.0", "duration_s = 6.0")
+    short = src.read_text().replace("duration_s = 12.0", "duration_s = 6.0").replace("dt_s = 0.002", "dt_s = 0.005")
     (tmp_path / "tracks").mkdir()
     (tmp_path / "tracks/target-s-curve.csv").write_text((src.parent / "tracks/target-s-curve.csv").read_text())
     (tmp_path / "track-csv.toml").write_text(short)
