@@ -1,0 +1,189 @@
+"""The sitl command as a process: MAVProxy headless, clean start and stop, the world on Zenoh."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from guidance import wire
+from guidance.scenario import load_scenario
+from guidance.zenoh_session import build_config, free_tcp_port, router_config
+from sitl.testing import free_udp_base, sitl_process
+from sitl.world import World
+from tests.sitl.conftest import Client, write_scenario
+
+MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
+
+
+def _udp_ports_of(pid: int) -> set[int]:
+    """Local UDP ports of a process, from /proc (its socket inodes matched in /proc/net/udp)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        cols = line.split()
+        if cols[9] in inodes:
+            ports.add(int(cols[1].split(":")[1], 16))
+    return ports
+
+
+def _port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+@pytest.mark.parametrize("flavour,mode", [("px4", "LOITER"), ("ardupilot", "STABILIZE")])
+def test_mavproxy_headless_reports_mode_and_arming(tmp_path, flavour, mode):
+    gcs = free_udp_base(1)
+    with sitl_process(str(write_scenario(tmp_path)), count=1, args=["--gcs-port", str(gcs), "--autopilot", flavour]) as sitl:
+        proc = subprocess.Popen([MAVPROXY, f"--master=udpin:127.0.0.1:{gcs}", "--non-interactive",
+                                 f"--state-basedir={tmp_path}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True, cwd=tmp_path)
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+        reader.start()
+        try:
+            end = time.monotonic() + 15
+            while time.monotonic() < end and not any("Detected vehicle 1:1" in ln for ln in lines):
+                time.sleep(0.1)
+            c = Client(sitl.port(0))
+            try:
+                if flavour == "ardupilot":
+                    assert c.command(176, 1, 5).result == 0  # LOITER, so MAVProxy reports a change
+                assert c.command(400, 1).result == 0
+            finally:
+                c.close()
+            while time.monotonic() < end and not any("ARMED" in ln and "DISARMED" not in ln for ln in lines):
+                time.sleep(0.1)
+        finally:
+            os.kill(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+            reader.join(5)
+        text = "".join(lines)
+        assert "Detected vehicle 1:1" in text, text
+        assert f"Mode {mode}" in text, text
+        if flavour == "ardupilot":
+            assert "Mode LOITER" in text or "LOITER>" in text, text  # the new mode (prompt or message)
+        assert any("ARMED" in ln and "DISARMED" not in ln for ln in lines), text
+
+
+def test_sitl_process_starts_serves_and_stops_cleanly(tmp_path):
+    router_port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    path = write_scenario(tmp_path)
+    sc = load_scenario(path)
+    keys = wire.Keys(sc.prefix)
+    with zenoh.open(router_config([endpoint])) as router:
+        got: dict[str, list] = {"target": [], "obstacle": [], "world": []}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            kind = "target" if key == keys.target else "world" if key == keys.world else "obstacle"
+            typ = {"target": wire.Target, "world": wire.WorldStatus, "obstacle": wire.ObstacleState}[kind]
+            assert str(sample.encoding) == wire.encoding_of(typ)
+            got[kind].append(wire.decode(sample.payload.to_bytes(), typ))
+
+        sub = router.declare_subscriber(keys.everything, on_sample)
+        with sitl_process(str(path), count=4, world=True, args=["--connect", endpoint]) as sitl:
+            pid = sitl.pid
+            ports = _udp_ports_of(pid)
+            assert len(ports) == 4  # one API socket per vehicle (no GCS link asked for)
+            assert sum(line.startswith("uav ") for line in sitl.lines) == 4
+            c = Client(sitl.port(3), target=4)
+            try:
+                assert c.heartbeat() is not None
+            finally:
+                c.close()
+            end = time.monotonic() + 5
+            while time.monotonic() < end and len(got["world"]) < 10:
+                time.sleep(0.05)
+            os.kill(pid, signal.SIGINT)
+            assert sitl.proc.wait(10) == 0
+        sub.undeclare()
+    assert any("sitl: stopped" in line for line in sitl.lines)
+    assert not Path(f"/proc/{pid}").exists()
+    assert all(_port_free(p) for p in ports)
+    assert len(got["world"]) >= 10 and got["target"] and got["obstacle"][0].name == "rock"
+    sts = [w.st for w in got["world"]]
+    assert sts == sorted(sts) and got["world"][-1].running and got["world"][-1].duration_s == 4.0
+
+
+def test_count_beyond_an_explicit_list_is_an_error_naming_the_scenario():
+    out = subprocess.run([sys.executable, "-m", "sitl.cli", "paper-4.2a", "--count", "4", "--no-world"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "paper-4.2a" in out.stderr and "4" in out.stderr
+
+
+def test_world_holds_until_every_uav_flies_then_runs_and_ends(tmp_path):
+    path = write_scenario(tmp_path)
+    sc = load_scenario(path, count=2)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    keys = wire.Keys(sc.prefix)
+    with zenoh.open(router_config([endpoint])) as session:
+        with World(sc, session, hold_until_flying=True, rate_hz=50, speed_up=4.0) as world:
+            statuses = {i: session.declare_publisher(keys.status(i), encoding=wire.encoding_of(wire.VehicleStatus))
+                        for i in sc.uav_ids()}
+            time.sleep(0.2)
+            assert world.scenario_time() == (0.0, False)
+            statuses[1].put(wire.encode(wire.VehicleStatus(t=time.time(), id=1, phase="flying")))
+            statuses[2].put(wire.encode(wire.VehicleStatus(t=time.time(), id=2, phase="takeoff")))
+            time.sleep(0.2)
+            assert world.scenario_time() == (0.0, False)  # UAV 2 is not flying yet
+            statuses[2].put(b"{not json")  # dropped, not fatal
+            statuses[2].put(wire.encode(wire.VehicleStatus(t=time.time(), id=2, phase="flying")))
+            end = time.monotonic() + 2
+            while time.monotonic() < end and not world.scenario_time()[1]:
+                time.sleep(0.02)
+            st, running = world.scenario_time()
+            assert running and 0 < st < 1.0
+            time.sleep(1.2)  # 4.8 scenario seconds at speed-up 4: past duration_s = 4
+            assert world.scenario_time() == (4.0, False)
+            target, obstacles, status = world.messages(4.0, False)
+            assert (target.x, target.y) == pytest.approx((4.0, 2.0)) and obstacles[0].y == pytest.approx(1.0)
+            for p in statuses.values():
+                p.undeclare()
+        assert world.published > 20
+
+
+def test_world_takes_replayed_tracks(scenario_path):
+    import numpy as np
+
+    from guidance.motion import Sampled
+
+    sc = load_scenario(scenario_path, count=1)
+    track = Sampled(np.array([0.0, 10.0]), np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[1.0, 0.0], [1.0, 0.0]]))
+    with zenoh.open(build_config("peer", [], ["tcp/127.0.0.1:0"])) as session:
+        world = World(sc, session, target=track, obstacles={"rock": track, "extra": (2.0, track)})
+        try:
+            target, obstacles, _ = world.messages(2.5, True)
+            assert target.x == 2.5 and target.vx == 1.0
+            assert [(o.name, o.radius, o.x) for o in obstacles] == [("rock", 0.5, 2.5), ("extra", 2.0, 2.5)]
+            world.publish(2.5, True)
+        finally:
+            world.stop()
