@@ -15,9 +15,14 @@ import sys
 # Modules that register subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "guidance.commands",  # simulate, plot, summary, scenarios
+    "guidance.router",  # router
+    "guidance.up",  # up
     "sitl.cli",  # sitl
     "adapters.cli",  # bridge
     "guidance.daemon",  # daemon
+    "guidance.record",  # record
+    "guidance.replay",  # replay
+    "guidance.check",  # check
 ]
 
 

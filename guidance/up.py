@@ -212,106 +212,139 @@ def _free_udp_base(n: int) -> int:
     return free_udp_base(n)
 
 
+class LocalStack:
+    """The parts of one local run: a router in this process, and record, sitl, daemon, bridge.
+
+    ``cmd_up`` drives it; tests use it directly to kill and restart parts mid-flight.
+    """
+
+    ORDER = ("record", "sitl", "daemon", "bridge")
+
+    def __init__(self, sc: Scenario, out_dir: Path, autopilot: str | None = None, backend: str | None = None,
+                 speed_up: float | None = None, record: bool = True) -> None:
+        self.sc = sc
+        self.out_dir = out_dir
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.run_log = out_dir / "run.mcap"
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        zenoh_args = ["--mode", "client", "--connect", self.endpoint]
+        scenario_arg, count = sc.path, ["--count", str(sc.count)]
+        self.udp_base = _free_udp_base(sc.count)
+        vehicles = []
+        for i, uid in enumerate(sc.uav_ids()):
+            vehicles += ["--vehicle", f"{uid}=udpin:127.0.0.1:{self.udp_base + i}"]
+        sitl_args = ["--port-base", str(self.udp_base), "--hold-until-flying"]
+        if autopilot:
+            sitl_args += ["--autopilot", autopilot]
+        if speed_up:
+            sitl_args += ["--speed-up", str(speed_up)]
+        bridge_args = ["--only-listed", *vehicles]
+        if backend:
+            bridge_args += ["--backend", backend]
+        argv = {
+            "record": _cli("-q", "record", scenario_arg, "--out", str(self.run_log), *zenoh_args),
+            "sitl": _cli("sitl", scenario_arg, *count, *sitl_args, *zenoh_args),
+            "daemon": _cli("daemon", scenario_arg, *count, *zenoh_args),
+            "bridge": _cli("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
+        }
+        names = [n for n in self.ORDER if record or n != "record"]
+        self.parts = {n: Part(n, argv[n], out_dir / f"{n}.log") for n in names}
+        self.view = LiveView(sc)
+        self.session: zenoh.Session | None = None
+        self._subs: list = []
+
+    def start(self) -> None:
+        """Open the router and start every part, the recorder first."""
+        self.session = zenoh.open(router_config([self.endpoint]))
+        prefix, v = self.sc.prefix, self.view
+        for key, cb in ((f"{prefix}/status/*", v.on_status), (f"{prefix}/state/*", v.on_state),
+                        (f"{prefix}/target", v.on_target), (f"{prefix}/obstacle/*", v.on_obstacle),
+                        (f"{prefix}/world", v.on_world), (f"{prefix}/metrics/**", v.on_metrics)):
+            self._subs.append(self.session.declare_subscriber(key, cb))
+        log.info("Zenoh router on %s; run directory %s", self.endpoint, self.out_dir)
+        for part in self.parts.values():
+            part.start()
+            if part.name == "record":
+                time.sleep(0.5)  # let the recorder subscribe before anything is published
+
+    def restart(self, name: str) -> None:
+        """Start a part again (after it died or was killed), with the same arguments and log."""
+        old = self.parts[name]
+        if old.returncode is None:
+            raise RuntimeError(f"{name} is still running")
+        part = Part(name, old.argv, old.log_path.with_name(f"{name}-restart{old.log_path.suffix}"))
+        self.parts[name] = part
+        part.start()
+
+    def shutdown(self) -> None:
+        """Stop in order: bridge (lands the vehicles), daemon, stand-in, recorder; close the router."""
+        for name, timeout in (("bridge", 60.0), ("daemon", 10.0), ("sitl", 10.0), ("record", 10.0)):
+            if name in self.parts:
+                self.parts[name].stop(timeout)
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def crashed(self) -> list[str]:
+        return [p.name for p in self.parts.values() if p.returncode not in (0, None)]
+
+    def summarize(self) -> dict:
+        """Summary and plot of the recorded run, as ``simulate`` gives them."""
+        from guidance.analysis import series_from_log, summarize
+        from guidance.plot import plot_run
+        from guidance.runlog import read_run_log
+
+        series = series_from_log(read_run_log(self.run_log))
+        summary = summarize(series, self.sc.criteria, self.sc.run.capture_radius_m)
+        plot = self.out_dir / "plot.png"
+        plot_run(series, plot, title=f"{self.sc.name} (up: live stack)", r=self.sc.law.r, rho0=self.sc.law.rho0)
+        summary.update({"scenario": self.sc.name, "run_log": str(self.run_log), "plot": str(plot)})
+        return summary
+
+
 def cmd_up(args: argparse.Namespace) -> int:
-    from guidance.analysis import series_from_log, summarize
     from guidance.commands import format_summary
-    from guidance.plot import plot_run
-    from guidance.runlog import read_run_log
 
     sc = load_scenario(args.scenario, count=args.count)
-    out_dir = Path(args.out or f"runs/{sc.name}-up")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    run_log = out_dir / "run.mcap"
-    scenario_arg = sc.path
-    count = ["--count", str(sc.count)]
-
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    zenoh_args = ["--mode", "client", "--connect", endpoint]
-    udp_base = _free_udp_base(sc.count)
-    vehicles = []
-    for i, uid in enumerate(sc.uav_ids()):
-        vehicles += ["--vehicle", f"{uid}=udpin:127.0.0.1:{udp_base + i}"]
-
-    sitl_args = ["--port-base", str(udp_base), "--hold-until-flying"]
-    if args.autopilot:
-        sitl_args += ["--autopilot", args.autopilot]
-    if args.speed_up:
-        sitl_args += ["--speed-up", str(args.speed_up)]
-    bridge_args = ["--only-listed", *vehicles]
-    if args.backend:
-        bridge_args += ["--backend", args.backend]
-
-    parts = {
-        "record": Part("record", _cli("-q", "record", scenario_arg, "--out", str(run_log), *zenoh_args),
-                       out_dir / "record.log"),
-        "sitl": Part("sitl", _cli("sitl", scenario_arg, *count, *sitl_args, *zenoh_args), out_dir / "sitl.log"),
-        "daemon": Part("daemon", _cli("daemon", scenario_arg, *count, *zenoh_args), out_dir / "daemon.log"),
-        "bridge": Part("bridge", _cli("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
-                       out_dir / "bridge.log"),
-    }
-
+    stack = LocalStack(sc, Path(args.out or f"runs/{sc.name}-up"), args.autopilot, args.backend, args.speed_up)
     stop = threading.Event()
-    interrupted = []
+    interrupted: list[int] = []
 
     def on_signal(signum: int, _frame: object) -> None:
         interrupted.append(signum)
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    view = LiveView(sc)
-    keys = wire.Keys(sc.prefix)
     failure: str | None = None
     try:
-        with zenoh.open(router_config([endpoint])) as session:
-            subs = [
-                session.declare_subscriber(f"{sc.prefix}/status/*", view.on_status),
-                session.declare_subscriber(f"{sc.prefix}/state/*", view.on_state),
-                session.declare_subscriber(keys.target, view.on_target),
-                session.declare_subscriber(f"{sc.prefix}/obstacle/*", view.on_obstacle),
-                session.declare_subscriber(keys.world, view.on_world),
-                session.declare_subscriber(f"{sc.prefix}/metrics/**", view.on_metrics),
-            ]
-            log.info("Zenoh router on %s; run directory %s", endpoint, out_dir)
-            for name in ("record", "sitl", "daemon", "bridge"):
-                parts[name].start()
-                if name == "record":
-                    time.sleep(0.5)  # let the recorder subscribe before anything is published
-            failure = _supervise(parts, view, sc, stop, args)
-            _shutdown(parts)
-            for s in subs:
-                s.undeclare()
+        stack.start()
+        failure = _supervise(stack.parts, stack.view, sc, stop, args)
     finally:
+        stack.shutdown()
         for s, handler in old.items():
             signal.signal(s, handler)
-        for part in parts.values():
-            if part.returncode is None and part.proc is not None:
-                part.stop(5)
-
-    crashed = [p.name for p in parts.values() if p.returncode not in (0, None, -signal.SIGTERM)]
+    crashed = stack.crashed()
     if crashed and failure is None:
         failure = f"{', '.join(crashed)} exited with an error"
-    summary: dict = {"scenario": sc.name, "run_log": str(run_log)}
+    summary: dict = {"scenario": sc.name, "run_log": str(stack.run_log)}
     try:
-        runlog = read_run_log(run_log)
-        series = series_from_log(runlog)
-        summary.update(summarize(series, sc.criteria, sc.run.capture_radius_m))
-        plot = out_dir / "plot.png"
-        plot_run(series, plot, title=f"{sc.name} (up: live stack)", r=sc.law.r, rho0=sc.law.rho0)
-        summary["plot"] = str(plot)
+        summary.update(stack.summarize())
     except (OSError, ValueError) as exc:
         failure = failure or f"no usable run log: {exc}"
     summary["failure"] = failure
     summary["interrupted"] = bool(interrupted)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    (stack.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.json:
         print(json.dumps(summary))
     elif "final_distance_m" in summary:
         print(format_summary(summary, sc.name))
-        print(f"  run log               {run_log}\n  plot                  {summary.get('plot')}")
+        print(f"  run log               {stack.run_log}\n  plot                  {summary.get('plot')}")
     if failure:
-        print(f"swarm-guidance up: {failure} (part logs in {out_dir})", file=sys.stderr)
-        for p in parts.values():
+        print(f"swarm-guidance up: {failure} (part logs in {stack.out_dir})", file=sys.stderr)
+        for p in stack.parts.values():
             if p.name in crashed:
                 print(f"--- {p.name} log tail:\n{p.tail()}", file=sys.stderr)
         return PART_FAILED
@@ -356,9 +389,3 @@ def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threa
         if live is not None:
             live.update(view.line())
             live.stop()
-
-
-def _shutdown(parts: dict[str, Part]) -> None:
-    """Stop in order: bridge (lands the vehicles), daemon, stand-in, recorder."""
-    for name, timeout in (("bridge", 60.0), ("daemon", 10.0), ("sitl", 10.0), ("record", 10.0)):
-        parts[name].stop(timeout)
