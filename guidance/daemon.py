@@ -165,6 +165,7 @@ class TickResult:
     target: np.ndarray | None
     obstacles: np.ndarray
     extrapolated_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    state_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) age of each UAV's own state
 
 
 class GuidanceDaemon:
@@ -246,6 +247,7 @@ class GuidanceDaemon:
         self.setpoints_published = 0
         self._tick_times: deque[float] = deque(maxlen=4096)
         self._window_tick_times: list[float] = []
+        self._window_state_age: list[tuple[float, float]] = []
         self._last_metrics = -math.inf
         self.last_result: TickResult | None = None
         self.last_counts = {"live": 0, "stale": 0, "dropped": 0, "own": 0}
@@ -410,7 +412,7 @@ class GuidanceDaemon:
         return TickResult(ids=ids_out, setpoints=setpoints, branch=branch,
                           input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
                           positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
-                          extrapolated_ids=st.ids[extrap])
+                          extrapolated_ids=st.ids[extrap], state_age_s=age_law[own][order])
 
     def _obstacles(self, now: float) -> tuple[np.ndarray, list[float]]:
         rows, ages = [], []
@@ -478,6 +480,10 @@ class GuidanceDaemon:
         self.ticks += 1
         self._tick_times.append(dt)
         self._window_tick_times.append(dt)
+        if r.ids.shape[0]:
+            # age of each guided UAV's own newest state when this tick used it
+            ages = r.state_age_s
+            self._window_state_age.append((float(np.median(ages)), float(ages.max())))
         codes = np.bincount(r.branch.astype(np.int64), minlength=3)
         for name, c in zip(BRANCH_TEXT, codes.tolist()):
             self.branch_counts[name] += c
@@ -517,6 +523,7 @@ class GuidanceDaemon:
     def metrics(self) -> dict[str, object]:
         """Counters and the tick-time percentiles since the last report (s)."""
         window = np.asarray(self._window_tick_times or list(self._tick_times) or [0.0])
+        ages = np.asarray(self._window_state_age or [(0.0, 0.0)])
         inp = self.inputs
         counters = inp.counters()
         c = self.last_counts
@@ -527,6 +534,8 @@ class GuidanceDaemon:
             "tick_p50_s": float(np.percentile(window, 50)),
             "tick_p99_s": float(np.percentile(window, 99)),
             "tick_max_s": float(window.max()),
+            "state_age_p50_s": float(np.median(ages[:, 0])),  # median over ticks of the per-tick median
+            "state_age_max_s": float(ages[:, 1].max()),
             "overruns": self.overruns,
             "missed_ticks": self.missed_ticks,
             "received": counters["received"],
@@ -545,6 +554,7 @@ class GuidanceDaemon:
     def publish_metrics(self, now: float | None = None) -> dict[str, object]:
         values = self.metrics()
         self._window_tick_times = []
+        self._window_state_age = []
         self._last_metrics = self.clock() if now is None else now
         if self._metrics_pub is not None:
             self._metrics_pub.put(wire.encode(wire.Metrics(t=self.wall_clock(), part="guidance", values=values)))  # type: ignore[arg-type]
