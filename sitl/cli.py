@@ -166,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-q", "--quiet", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
     register(sub)
-    args = parser.parse_args(["sitl", *(sys.argv[1:] if argv is None else argv)])
+    argv = list(sys.argv[1:] if argv is None else argv)
+    head = [a for a in argv if a in ("-q", "--quiet", "-v", "-vv", "--verbose")]
+    args = parser.parse_args([*head, "sitl", *[a for a in argv if a not in head]])
     setup_logging(args.verbose, args.quiet)
     try:
         return int(args.func(args) or 0)

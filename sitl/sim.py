@@ -41,7 +41,8 @@ from guidance.frames import GeoOrigin, swarm_to_geodetic
 from guidance.scenario import Scenario, ScenarioError, SitlFault
 from sitl import autopilot as ap
 from sitl.autopilot import MAV_RESULT, Mode
-from sitl.fleet import (LANDED_IN_AIR, PARAM_KEYS, SP_NONE, SP_POS, SP_POSVEL, SP_VEL, Fleet)
+from sitl.fleet import PARAM_KEYS, SP_NONE, SP_POS, SP_POSVEL, SP_VEL, Fleet
+from sitl.geodesy import AnchoredGeodesy
 from sitl.mavcodec import Signer, frame, msg_type, parse, verify_signature
 
 __all__ = ["SitlConfig", "Simulator", "STREAMS", "sysid_for"]
@@ -263,6 +264,9 @@ class Simulator:
             self.param_values.append(values)
         self.fleet = Fleet(home, self.flavour, cfg.tau_s, si)
         self.fleet.prime()
+        self.geo = AnchoredGeodesy(cfg.origin, home)
+        self._sys_payload: dict[bool, bytes] = {}
+        self._home_payload: dict[int, bytes] = {}
         # Streams: interval (sim s, inf = off) and next due time per vehicle and stream.
         default = np.array([1.0 / cfg.rates_hz.get(name, 0) if cfg.rates_hz.get(name, 0) > 0 else np.inf
                             for name, _ in STREAMS])
@@ -300,6 +304,7 @@ class Simulator:
         self.seq = [[0] * n, [0] * n]  # per link (0 API, 1 GCS)
         self.signers: list[list[Signer | None]] = [[None] * n, [None] * n]
         self._stop = False
+        self._plain = False
         self._wall0 = 0.0
         self._handlers: dict[int, Callable] = {
             84: self._on_setpoint, 76: self._on_command_long, 75: self._on_command_int, 11: self._on_set_mode,
@@ -340,6 +345,7 @@ class Simulator:
         except OSError:
             self.close()
             raise
+        self._plain = not (cfg.gcs_port or cfg.signing_key or cfg.tlog or cfg.loss_up or cfg.latency_s or cfg.jitter_s)
 
     def _udp(self, host: str) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -481,6 +487,16 @@ class Simulator:
         """Send one message from vehicle i on its links (or one link), through the link faults."""
         if self.silent_l[i]:
             return
+        if self._plain and link <= 0:  # the hot path: API link only, no faults, no signing, no log
+            seqs = self.seq[0]
+            s = seqs[i]
+            seqs[i] = (s + 1) & 0xFF
+            try:
+                self.api_sock[i].sendto(frame(mt, payload, s, self.sysids[i], 1), self.api_dest[i])
+                self.stats["tx"] += 1
+            except OSError:
+                self.stats["send_errors"] += 1
+            return
         sysid = self.sysids[i]
         cfg = self.cfg
         for ln in ((0, 1) if link < 0 else (link,)):
@@ -553,7 +569,7 @@ class Simulator:
         ii = idx.tolist()
         if s == S_GPI:
             p, v = f.pos[idx], f.vel[idx]
-            geo = swarm_to_geodetic(p[:, 0], p[:, 1], p[:, 2], self.cfg.origin)
+            geo = self.geo.geodetic(idx, p)
             lat = np.round(geo[:, 0] * 1e7).astype(np.int64).tolist()
             lon = np.round(geo[:, 1] * 1e7).astype(np.int64).tolist()
             alt = np.round(geo[:, 2] * 1000).astype(np.int64).tolist()
@@ -598,8 +614,22 @@ class Simulator:
             for k, i in enumerate(ii):
                 emit(i, mt, mt.pack_kw(vtol_state=0, landed_state=ls[k]))
         elif s == S_GPS:
+            p, v = f.pos[idx], f.vel[idx]
+            geo = self.geo.geodetic(idx, p)
+            lat = np.round(geo[:, 0] * 1e7).astype(np.int64).tolist()
+            lon = np.round(geo[:, 1] * 1e7).astype(np.int64).tolist()
+            alt = np.round(geo[:, 2] * 1000).astype(np.int64).tolist()
+            gs = np.round(np.hypot(v[:, 0], v[:, 1]) * 100).astype(np.int64).tolist()
+            cog = (np.round(np.degrees(np.arctan2(v[:, 1], v[:, 0])) * 100).astype(np.int64) % 36000).tolist()
+            usec = (np.maximum(now - self.boot_time[idx], 0) * 1e6).astype(np.int64).tolist()
+            mt = MT[24]
             for k, i in enumerate(ii):
-                self._gps_raw(i, now)
+                if self.gps_ok_l[i]:
+                    pl = mt.pack_kw(time_usec=usec[k], lat=lat[k], lon=lon[k], alt=alt[k], eph=80, epv=120, vel=gs[k],
+                                    cog=cog[k], fix_type=3, satellites_visible=12)
+                else:
+                    pl = mt.pack_kw(time_usec=usec[k], eph=65535, epv=65535, vel=65535, cog=65535, fix_type=1)
+                emit(i, mt, pl)
         elif s == S_HOME:
             for i in ii:
                 self._home(i, -1)
@@ -619,31 +649,24 @@ class Simulator:
     def _sys_status(self, i: int) -> None:
         # Health bits of sensors that are not present are set too (nothing is failing there), so
         # that a GCS does not read a missing geofence as a breach.
-        health = HEALTH_ALL if self.gps_ok_l[i] else HEALTH_ALL & ~SENSOR_GPS & ~SENSOR_PREARM
-        self._emit(i, MT[1], MT[1].pack_kw(onboard_control_sensors_present=SENSORS, onboard_control_sensors_enabled=SENSORS,
-                                           onboard_control_sensors_health=health, load=200, voltage_battery=16200,
-                                           current_battery=-1, battery_remaining=100))
-
-    def _gps_raw(self, i: int, now: float) -> None:
-        f = self.fleet
         ok = self.gps_ok_l[i]
-        p = f.pos[i]
-        geo = swarm_to_geodetic(p[0], p[1], p[2], self.cfg.origin)
-        v = f.vel[i]
-        self._emit(i, MT[24], MT[24].pack_kw(
-            time_usec=int((now - self.boot_time[i]) * 1e6) if now > self.boot_time[i] else 0,
-            lat=int(round(geo[0] * 1e7)) if ok else 0, lon=int(round(geo[1] * 1e7)) if ok else 0,
-            alt=int(round(geo[2] * 1000)) if ok else 0, eph=80 if ok else 65535, epv=120 if ok else 65535,
-            vel=int(round(math.hypot(v[0], v[1]) * 100)) if ok else 65535,
-            cog=int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000 if ok else 65535,
-            fix_type=3 if ok else 1, satellites_visible=12 if ok else 0))
+        pl = self._sys_payload.get(ok)
+        if pl is None:
+            health = HEALTH_ALL if ok else HEALTH_ALL & ~SENSOR_GPS & ~SENSOR_PREARM
+            pl = self._sys_payload[ok] = MT[1].pack_kw(
+                onboard_control_sensors_present=SENSORS, onboard_control_sensors_enabled=SENSORS,
+                onboard_control_sensors_health=health, load=200, voltage_battery=16200, current_battery=-1,
+                battery_remaining=100)
+        self._emit(i, MT[1], pl)
 
     def _home(self, i: int, link: int) -> None:
-        g = self.home_geo[i]
-        self._emit(i, MT[242], MT[242].pack_kw(
-            latitude=int(round(g[0] * 1e7)), longitude=int(round(g[1] * 1e7)), altitude=int(round(g[2] * 1000)),
-            x=0.0, y=0.0, z=0.0, q=[1.0, 0.0, 0.0, 0.0], time_usec=int(max(self.sim_now - self.boot_time[i], 0) * 1e6)),
-            link)
+        pl = self._home_payload.get(i)
+        if pl is None:  # home never moves: pack it once (time_usec 0: unknown)
+            g = self.home_geo[i]
+            pl = self._home_payload[i] = MT[242].pack_kw(
+                latitude=int(round(g[0] * 1e7)), longitude=int(round(g[1] * 1e7)), altitude=int(round(g[2] * 1000)),
+                x=0.0, y=0.0, z=0.0, q=[1.0, 0.0, 0.0, 0.0])
+        self._emit(i, MT[242], pl, link)
 
     def _autopilot_version(self, i: int, link: int) -> None:
         fl = self.flavour_l[i]
