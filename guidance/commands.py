@@ -9,7 +9,7 @@ import math
 import sys
 from pathlib import Path
 
-from guidance.scenario import DEFAULT_SCENARIO, list_scenarios, load_scenario
+from guidance.scenario import DEFAULT_SCENARIO, ScenarioError, list_scenarios, load_scenario
 
 log = logging.getLogger("guidance.commands")
 
@@ -25,6 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--count", type=int, metavar="N", help="override the swarm size (first N of the placement)")
     p.add_argument("--kinematics", choices=["single_integrator", "first_order"],
                    help="override the scenario's vehicle model")
+    p.add_argument("--control-hz", type=float, metavar="HZ",
+                   help="run the law at this rate, held in between (as the live daemon does); default every step")
+    p.add_argument("--latency-ms", type=float, metavar="MS",
+                   help="the law sees the world this much late (the live pipeline's latency); default 0")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
@@ -102,8 +106,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from guidance.simulate import simulate, write_run_log
 
     sc = load_scenario(args.scenario, count=args.count)
-    if args.kinematics:
-        sc = msgspec.structs.replace(sc, kinematics=msgspec.structs.replace(sc.kinematics, model=args.kinematics))
+    changes = {"model": args.kinematics, "control_hz": args.control_hz,
+               "latency_s": None if args.latency_ms is None else args.latency_ms / 1e3}
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if changes:
+        try:
+            sc = msgspec.structs.replace(sc, kinematics=msgspec.convert(
+                msgspec.structs.asdict(sc.kinematics) | changes, type(sc.kinematics)))
+        except msgspec.ValidationError as exc:
+            raise ScenarioError(f"{sc.path}: command line: {exc}") from None
     report, stop = _progress(not args.no_progress)
     try:
         result = simulate(sc, progress=report)

@@ -203,13 +203,18 @@ class Kinematics(_Section):
     """How a simulated vehicle follows its velocity setpoint.
 
     single_integrator: the paper's q' = u. first_order: v' = (u - v) / tau_s, with
-    |v'| <= accel_max_mps2 and |v| <= speed_max_mps, like a real multicopter.
+    |v'| <= accel_max_mps2 and |v| <= speed_max_mps, like a real multicopter. The stand-in
+    always uses the first-order response with these limits; ``model`` is for simulate.
     """
 
     model: Literal["single_integrator", "first_order"] = "single_integrator"
     tau_s: Positive = 0.3
     accel_max_mps2: Positive = 4.0
     speed_max_mps: Positive = 12.0
+    # Offline only, to mimic the live loop: the law runs at control_hz (held in between,
+    # None = every step) on a view of the world latency_s old.
+    control_hz: Positive | None = None
+    latency_s: NonNegative = 0.0
 
 
 class Run(_Section):

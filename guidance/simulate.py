@@ -105,11 +105,18 @@ def simulate(
     capture = None
     capture_r = scenario.run.capture_radius_m
     progress_every = max(1, steps // 100)
+    kin = scenario.kinematics
+    control_every = 1 if kin.control_hz is None else max(1, int(round(1.0 / (kin.control_hz * dt))))
+    delay = int(round(kin.latency_s / dt))
+    history = [q] * (delay + 1)  # the swarm as the law sees it, delay steps ago
     k = 0
     for step in range(steps + 1):
         t = float(times[step])
         tp, tv, obs = tp_all[step], tv_all[step], obs_all[step]
-        res = law.evaluate(q, tp, tv, obs, params, checked=False)
+        if step % control_every == 0:
+            # The law sees positions, target and obstacles `delay` steps old (the live pipeline's latency).
+            seen = max(step - delay, 0)
+            res = law.evaluate(history[0], tp_all[seen], tv_all[seen], obs_all[seen], params, checked=False)
         # Extrema at every step, so a near miss between samples is not lost.
         min_sep = min(min_sep, _min_pair_distance(q))
         if m:
@@ -129,8 +136,12 @@ def simulate(
             progress(t, duration)
         if step == steps:
             break
-        v = step_kinematics(v, res.setpoints, dt, scenario.kinematics)
+        v = step_kinematics(v, res.setpoints, dt, kin)
         q = q + v * dt  # dot{q} = v (explicit Euler)
+        if delay:
+            history = history[1:] + [q]
+        else:
+            history[0] = q
     return SimResult(
         t=t_log[:k],
         positions=pos_log[:k],
