@@ -49,7 +49,7 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
 
 
-def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float) -> dict:
+def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float) -> dict:
     keys = wire.Keys(load_scenario(SCENARIO).prefix)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(router_config([ep]))
@@ -104,7 +104,7 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float) -
             published["states"] += n
             k += 1
 
-    extra = ["--metrics-period", "1"]
+    extra = ["--metrics-period", "1", "--rate", str(tick_hz)]
     if mode == "batch":
         extra.append("--batch")
     daemon = DaemonProcess.start(SCENARIO, connect=ep, extra=extra)
@@ -148,6 +148,7 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float) -
         "state_age_p50_ms": round(1e3 * float(np.median([w["state_age_p50_s"] for w in window])), 1) if window else None,
         "state_age_max_ms": round(1e3 * max(w["state_age_max_s"] for w in window), 1) if window else None,
         "state_period_ms": round(1e3 / state_hz, 1),
+        "tick_hz": tick_hz,
         "states_published_per_s": round((p1 - p0) / wall),
         "publisher_late_cycles": published["late"],
         "setpoints_received_per_s": round((r1 - r0) / wall),
@@ -166,12 +167,13 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup", type=float, default=3.0)
     ap.add_argument("--state-hz", type=float, default=20.0)
+    ap.add_argument("--tick-hz", type=float, default=20.0, help="the daemon's --rate")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     rows = []
     for n in args.n:
         for mode in args.modes:
-            row = run_one(n, mode, args.seconds, args.warmup, args.state_hz)
+            row = run_one(n, mode, args.seconds, args.warmup, args.state_hz, args.tick_hz)
             rows.append(row)
             print(json.dumps(row), flush=True)
     print()

@@ -60,6 +60,8 @@ HOLD = 2  # branch code of a zero-velocity setpoint in a SetpointBatch (0, 1 are
 BRANCH_TEXT = ("tracking", "repelling", "hold")
 EXIT_CLAIM_CONFLICT = 3
 EXIT_ZENOH = 4
+_MAX_LINES = 10  # per-UAV log lines per tick before a summary line replaces them
+_NEW_PUBLISHERS_PER_TICK = 50  # declaring a publisher costs ~1 ms: spread them over ticks
 
 
 # ----------------------------------------------------------------------------- shards
@@ -439,14 +441,32 @@ class GuidanceDaemon:
         extrap_now = set(ids[extrap].tolist())
         dropped_now = set(ids[~usable].tolist())
         by_id = dict(zip(ids.tolist(), age.tolist()))
-        for uav in sorted(extrap_now - self._extrapolating - self._dropped_uavs):
-            log.warning("UAV %d: state %.2f s old (> stale_s %g s): extrapolating from its last velocity",
-                        uav, by_id[uav], self.stale_s)
-        for uav in sorted(dropped_now - self._dropped_uavs):
-            log.error("UAV %d: no state for %.2f s (> 2 x stale_s): DROPPED from the computation, so its "
-                      "neighbours no longer avoid it; %s", uav, by_id[uav], self._liveliness_text(uav))
-        for uav in sorted((self._extrapolating | self._dropped_uavs) - extrap_now - dropped_now):
-            log.info("UAV %d: fresh state again", uav)
+        # One line per UAV while few change at once; a summary line when many do (at 10,000
+        # UAVs a per-UAV line each would stall the tick).
+        newly = sorted(extrap_now - self._extrapolating - self._dropped_uavs)
+        if len(newly) > _MAX_LINES:
+            log.warning("%d UAVs (%s): state older than stale_s %g s: extrapolating from their last velocity",
+                        len(newly), format_uav_spec(newly)[:400], self.stale_s)
+        else:
+            for uav in newly:
+                log.warning("UAV %d: state %.2f s old (> stale_s %g s): extrapolating from its last velocity",
+                            uav, by_id[uav], self.stale_s)
+        lost = sorted(dropped_now - self._dropped_uavs)
+        if len(lost) > _MAX_LINES:
+            alive = sum(1 for u in lost if str(u) in self.alive_uavs)
+            log.error("%d UAVs (%s): no state for over 2 x stale_s: DROPPED from the computation, so their "
+                      "neighbours no longer avoid them; %d of them still have their link token", len(lost),
+                      format_uav_spec(lost)[:400], alive)
+        else:
+            for uav in lost:
+                log.error("UAV %d: no state for %.2f s (> 2 x stale_s): DROPPED from the computation, so its "
+                          "neighbours no longer avoid it; %s", uav, by_id[uav], self._liveliness_text(uav))
+        back = sorted((self._extrapolating | self._dropped_uavs) - extrap_now - dropped_now)
+        if len(back) > _MAX_LINES:
+            log.info("%d UAVs (%s): fresh state again", len(back), format_uav_spec(back)[:400])
+        else:
+            for uav in back:
+                log.info("UAV %d: fresh state again", uav)
         self._extrapolating, self._dropped_uavs = extrap_now, dropped_now
 
     def _log_hold(self, reason: str) -> None:
@@ -460,10 +480,19 @@ class GuidanceDaemon:
         """Put the tick's setpoints on the per-UAV keys and/or the shard's batch key."""
         if self.publish in ("keys", "both"):
             encode, Setpoint = wire.encode, wire.Setpoint
+            pubs, budget = self._publishers, _NEW_PUBLISHERS_PER_TICK
             for uav, (vx, vy), b, a in zip(r.ids.tolist(), r.setpoints.tolist(), r.branch.tolist(), r.input_age_s.tolist()):
-                sp = Setpoint(t=r.t, id=uav, vx=vx, vy=vy, branch=BRANCH_TEXT[b], input_age_s=a,
-                              reason=r.reason if b == HOLD else "")
-                self._publisher(uav).put(encode(sp))
+                sp = encode(Setpoint(t=r.t, id=uav, vx=vx, vy=vy, branch=BRANCH_TEXT[b], input_age_s=a,
+                                     reason=r.reason if b == HOLD else ""))
+                p = pubs.get(uav)
+                if p is None and budget > 0:
+                    budget -= 1
+                    p = self._publisher(uav)
+                if p is not None:
+                    p.put(sp)
+                else:  # not declared yet (shard "all", a UAV just heard): a plain put this tick
+                    self.session.put(self.keys.setpoint(uav), sp, encoding=wire.encoding_of(wire.Setpoint),
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
         if self._batch_pub is not None:
             batch = wire.SetpointBatch(t=r.t, ids=r.ids.tolist(), vx=r.setpoints[:, 0].tolist(),
                                        vy=r.setpoints[:, 1].tolist(), branch=r.branch.tolist(),
