@@ -1,8 +1,8 @@
 """Benchmark: the largest fleet the stand-in keeps in real time on one core.
 
 For each vehicle count N, the stand-in (``python -m sitl.cli``, default rates) runs in its
-own process, pinned to one core (``taskset``-style ``os.sched_setaffinity``) when the machine
-has two or more; a client process pinned to another core receives every vehicle's
+own process (one thread: it can use one core at most; ``--pin`` also pins it to core 0 and
+the client to core 1, which only helps on an otherwise idle machine); the client receives every vehicle's
 telemetry on N udpin sockets (one selector) and sends 20 Hz
 SET_POSITION_TARGET_LOCAL_NED velocity setpoints to every vehicle. After a warm-up the
 client measures for ``--seconds``:
@@ -78,7 +78,8 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
             socks.append(s)
         cmd = [sys.executable, "-m", "sitl.cli", str(path), "--port-base", str(base), "--no-world", "-q",
                "--summary-every", "3600"]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        out = open(Path(tmp) / "sitl.out", "w")  # a file, not a pipe: nobody reads it while we measure
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
         ncpu = os.cpu_count() or 1
         if pin and ncpu >= 2:
             os.sched_setaffinity(proc.pid, {0})
@@ -121,7 +122,7 @@ def _measure(n, proc, socks, sel, seconds, warmup) -> dict:
         if now >= t_end:
             break
         if proc.poll() is not None:
-            raise RuntimeError(f"stand-in exited: {proc.stdout.read()[-2000:]}")
+            raise RuntimeError(f"stand-in exited with {proc.returncode}")
         if not measuring and now >= t_measure:
             measuring = True
             cpu0 = (_cpu_s(proc.pid), now)
@@ -186,13 +187,13 @@ def main() -> int:
     ap.add_argument("--counts", default="100,250,500,1000,1500,2000")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup", type=float, default=3.0)
-    ap.add_argument("--no-pin", action="store_true", help="do not pin the stand-in and the client to cores")
+    ap.add_argument("--pin", action="store_true", help="pin the stand-in to core 0 and the client to core 1")
     args = ap.parse_args()
     print(f"{'vehicles':>8} {'RTF min':>8} {'RTF mean':>8} {'late':>7} {'received':>8} {'CPU':>6} "
           f"{'us CPU/veh/s':>12} {'client rx/s':>11}  verdict")
     best = 0
     for n in [int(x) for x in args.counts.split(",")]:
-        r = run_count(n, args.seconds, args.warmup, not args.no_pin)
+        r = run_count(n, args.seconds, args.warmup, args.pin)
         ok = r["rtf"] >= 0.99 and r["late"] <= 0.001 and r["received"] >= 0.995
         best = n if ok else best
         print(f"{n:>8} {r['rtf']:>8.4f} {r['rtf_mean']:>8.4f} {r['late'] * 100:>6.2f}% {r['received'] * 100:>7.1f}% "

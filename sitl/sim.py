@@ -1,6 +1,6 @@
 """The stand-in's event loop: N simulated vehicles, each its own MAVLink system on its own sockets.
 
-One thread, one ``selectors`` loop (epoll on Linux) over every vehicle's sockets, and a
+One thread, one epoll loop (Linux) over every vehicle's sockets, and a
 fixed-rate tick that steps the whole fleet's kinematics (``sitl.fleet``, vectorised) and
 sends the telemetry that is due. Per-vehicle Python runs only for packets: a received
 command or setpoint writes one row of the fleet's arrays, and each telemetry packet is one
@@ -26,7 +26,7 @@ import heapq
 import logging
 import math
 import random
-import selectors
+import select
 import socket
 import struct
 import sys
@@ -295,7 +295,7 @@ class Simulator:
         self._last_due: dict = {}
         self._sig_streams: dict = {}
         self.tlog = _Tlog(cfg.tlog) if cfg.tlog else None
-        self.sel: selectors.BaseSelector | None = None
+        self.sel: select.epoll | None = None
         self.socks: list[socket.socket] = []
         self.api_sock: list[socket.socket] = []
         self.gcs_sock: list[socket.socket | None] = []
@@ -316,7 +316,10 @@ class Simulator:
     def open(self) -> None:
         cfg = self.cfg
         bind_host = "127.0.0.1" if cfg.host.startswith("127.") or cfg.host == "localhost" else "0.0.0.0"
-        self.sel = selectors.DefaultSelector()
+        # epoll straight, not selectors: one wake-up can report hundreds of sockets and the
+        # selectors wrapper costs a few microseconds per ready socket.
+        self.sel = select.epoll()
+        self._fds: dict[int, tuple[socket.socket, tuple[int, int]]] = {}
         gcs_ok = set()
         if cfg.gcs_port:
             seen = set()
@@ -333,11 +336,11 @@ class Simulator:
                 s = self._udp(bind_host)
                 self.api_sock.append(s)
                 self.api_dest.append((cfg.host, cfg.port_base + i))
-                self.sel.register(s, selectors.EVENT_READ, (i, 0))
+                self._fds[s.fileno()] = (s, (i, 0))
                 g = None
                 if i in gcs_ok:
                     g = self._udp(bind_host)
-                    self.sel.register(g, selectors.EVENT_READ, (i, 1))
+                    self._fds[g.fileno()] = (g, (i, 1))
                 self.gcs_sock.append(g)
                 if cfg.signing_key:
                     self.signers[0][i] = Signer(cfg.signing_key, 0)
@@ -345,6 +348,8 @@ class Simulator:
         except OSError:
             self.close()
             raise
+        for fd in self._fds:
+            self.sel.register(fd, select.EPOLLIN)
         self._plain = not (cfg.gcs_port or cfg.signing_key or cfg.tlog or cfg.loss_up or cfg.latency_s or cfg.jitter_s)
 
     def _udp(self, host: str) -> socket.socket:
@@ -394,8 +399,10 @@ class Simulator:
             timeout = next_tick - now
             if self._delayed:
                 timeout = min(timeout, self._delayed[0][0] - now)
-            for key, _ in sel.select(max(timeout, 0.0)):
-                self._on_readable(key.fileobj, key.data)
+            fds = self._fds
+            for fd, _ in sel.poll(max(timeout, 0.0)):
+                sock, data = fds[fd]
+                self._on_readable(sock, data)
             if self._delayed:
                 self._flush_delayed(time.monotonic())
             now = time.monotonic()
