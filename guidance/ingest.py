@@ -85,7 +85,10 @@ class StateTable:
 
     def update(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray) -> None:
         """Store rows (unique ids) received at ``rx``; a row older than the stored one is ignored."""
-        slots = self.slots_for(ids)
+        self.update_slots(self.slots_for(ids), pos, vel, rx)
+
+    def update_slots(self, slots: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray) -> None:
+        """Like :meth:`update`, for rows whose slots are known."""
         rx = np.broadcast_to(np.asarray(rx, dtype=np.float64), slots.shape)
         newer = self._rx[slots] <= rx
         slots = slots[newer]
@@ -137,6 +140,7 @@ class Inputs:
         self.decoded = 0
         self._pending: dict[tuple[str, str], tuple[bytes, float]] = {}
         self._lock = threading.Lock()
+        self._batch_slots: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._logged_keys: set[str] = set()
         self._log_overflow = False
 
@@ -217,11 +221,19 @@ class Inputs:
     def _take_batch(self, key: str, raw: bytes, rx: float) -> None:
         b = wire.decode(raw, wire.StateBatch)
         ids = np.asarray(b.ids, dtype=np.int64)
-        if np.unique(ids).shape[0] != ids.shape[0]:
-            raise wire.WireError("schema", "a state batch lists the same id twice")
+        # A source usually sends the same ids in the same order: reuse its checked slots.
+        cached = self._batch_slots.get(key)
+        if cached is not None and np.array_equal(cached[0], ids):
+            slots = cached[1]
+        else:
+            if np.unique(ids).shape[0] != ids.shape[0]:
+                raise wire.WireError("schema", "a state batch lists the same id twice")
+            slots = self.states.slots_for(ids)
+            if len(self._batch_slots) < 1024:
+                self._batch_slots[key] = (ids, slots)
         pos = np.stack([np.asarray(b.x, dtype=np.float64), np.asarray(b.y, dtype=np.float64)], axis=1)
         vel = np.stack([np.asarray(b.vx, dtype=np.float64), np.asarray(b.vy, dtype=np.float64)], axis=1)
-        self.states.update(ids, pos.reshape(-1, 2), vel.reshape(-1, 2), rx)
+        self.states.update_slots(slots, pos.reshape(-1, 2), vel.reshape(-1, 2), rx)
 
     def _take_obstacle(self, key: str, raw: bytes, rx: float) -> None:
         o = wire.decode(raw, wire.ObstacleState)
