@@ -6,7 +6,7 @@ keeps an *anchor*: a point converted exactly with pymap3d (guidance.frames), and
 Jacobian of the exact map there (central differences, also pymap3d). Between anchors,
 geodetic = anchor_geo + J (p - anchor); the error is second order, about d^2 / R, so
 re-anchoring whenever a vehicle is more than ``reanchor_m`` (50 m) from its anchor keeps
-it below 0.5 mm (tests/sitl/test_fleet.py checks it against pymap3d).
+it below 0.5 mm (tests/sitl/test_units.py checks it against pymap3d).
 """
 
 from __future__ import annotations
