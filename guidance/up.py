@@ -116,6 +116,7 @@ class LiveView:
 
     scenario: Scenario
     phases: dict[int, str] = field(default_factory=dict)
+    phase_history: dict[int, list[str]] = field(default_factory=dict)  # each UAV's phases, in order
     states: dict[int, tuple[float, float]] = field(default_factory=dict)
     target: tuple[float, float] | None = None
     obstacles: dict[str, tuple[float, float, float, float, float]] = field(default_factory=dict)
@@ -134,6 +135,8 @@ class LiveView:
             m = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
         except wire.WireError:
             return
+        if self.phases.get(m.id) != m.phase:
+            self.phase_history.setdefault(m.id, []).append(m.phase)
         self.phases[m.id] = m.phase
 
     def on_state(self, s: zenoh.Sample) -> None:
