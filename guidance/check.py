@@ -1,11 +1,26 @@
 """``swarm-guidance check LOG``: re-run the law offline on a run's recorded inputs.
 
-``swarm-guidance check LOG [--scenario S] [--tol X] [--window S] [--json]``
+``swarm-guidance check LOG [--scenario S] [--tol X] [--window S] [--by-receive-time] [--json]``
 
 Every recorded setpoint tick is recomputed from what the daemon had at that moment, and
 the recomputed setpoints are compared with the recorded ones. A tick is identified by
 the setpoint payload's ``t`` (the daemon's tick time; for ``simulate`` logs the scenario
-time, equal to the log time). Its inputs are, as in the daemon (``guidance/daemon.py``):
+time, equal to the log time).
+
+**Exact, from the daemon's own record.** A daemon puts a :class:`wire.TickInputs` per
+tick on ``{prefix}/inputs/{shard}``: the UAVs in the law (in its row order), the stamp
+(the sample's own ``t``) of each state, target and obstacle sample it used, and the ages
+it dead-reckoned with. When the log has that record for a tick, the tick's inputs are
+those very samples, found in the log by key and stamp, dead-reckoned with the recorded
+ages, in the recorded order: the recomputation is the daemon's arithmetic on the daemon's
+inputs, so a correct run agrees to the last bit (counted in ``exact_ticks``). Only the
+law's gains come from the scenario then; the selection and the timeouts are the daemon's.
+A tick whose record names a sample the log lacks (the recorder missed it) falls back to
+the reconstruction below (``inputs_not_in_log``).
+
+**Reconstructed, from receive times** (logs without records: ``simulate``, a daemon run
+with ``--no-inputs``, older logs; or ``--by-receive-time``). Its inputs are, as in the
+daemon (``guidance/daemon.py``):
 
 - every UAV's latest state received at or before the tick (log time <= t); a state older
   than ``stale_s`` is dead-reckoned, q + v age, and one older than 2 ``stale_s`` dropped;
@@ -15,8 +30,9 @@ time, equal to the log time). Its inputs are, as in the daemon (``guidance/daemo
   older than ``obstacle_expiry_s`` it is left out;
 
 with the law's gains and these timeouts from the scenario (``--scenario``, else the one
-embedded in the log). Ages are measured on the recorder's receive times, which on one
-host differ from the daemon's by well under a millisecond. So a sample received within
+embedded in the log). Ages are measured on the recorder's receive times, which differ
+from the daemon's (by a few ms on one busy host; by the clock offset across hosts). So a
+sample received within
 ``--window`` (default 5 ms) of a tick may have reached the daemon on the other side of
 it: a setpoint that disagrees is recomputed with the inputs as of t - window and
 t + window too, and agrees if one of them reproduces it (counted as ``resolved_by_window``).
@@ -82,6 +98,9 @@ class CheckReport:
     resolved_by_window: int = 0
     without_state: int = 0  # a setpoint for a UAV whose state the log does not have at its tick
     hold_ticks: int = 0
+    exact_ticks: int = 0  # ticks recomputed from the daemon's TickInputs record
+    reconstructed_ticks: int = 0  # ticks recomputed from receive times
+    inputs_not_in_log: int = 0  # ticks with a record naming a sample the log lacks (reconstructed instead)
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -95,7 +114,12 @@ class CheckReport:
 
     def lines(self) -> list[str]:
         out = [f"check {self.log} against the law of {self.scenario}:",
-               f"  {self.compared} setpoints compared in {self.ticks} ticks (tolerance {self.tol_mps:g} m/s)"]
+               f"  {self.compared} setpoints compared in {self.ticks} ticks (tolerance {self.tol_mps:g} m/s)",
+               f"  inputs: {self.exact_ticks} ticks from the daemon's record of the samples it used, "
+               f"{self.reconstructed_ticks} rebuilt from receive times"]
+        if self.inputs_not_in_log:
+            out.append(f"  {self.inputs_not_in_log} ticks named samples the log lacks (the recorder missed them): "
+                       "rebuilt from receive times")
         if self.differences:
             out.append(f"  DIFFER: {self.differences} setpoints ({self.branch_mismatches} with another branch), "
                        f"max difference {self.max_diff_mps:.6g} m/s, first at t = {self.first_difference_t_s:.3f} s")
@@ -135,6 +159,38 @@ class _Stream:
         return None if k < 0 else (self.t[k], self.rows[k])
 
 
+class _ByStamp:
+    """Samples by (name, stamp): the row a sender stamped ``t``, as :class:`wire.TickInputs` names it.
+
+    A name and stamp seen twice with different contents (a sender that stamps two samples
+    alike) is ambiguous: the one logged last at or before the record is taken, and counted.
+    """
+
+    def __init__(self) -> None:
+        self.rows: dict[tuple[object, float], tuple[float, ...]] = {}
+        self.clashes: dict[tuple[object, float], list[tuple[float, tuple[float, ...]]]] = {}
+        self.first_log: dict[tuple[object, float], float] = {}
+
+    def add(self, name: object, stamp: float, log_time: float, row: tuple[float, ...]) -> None:
+        key = (name, stamp)
+        old = self.rows.get(key)
+        if old is None:
+            self.rows[key] = row
+            self.first_log[key] = log_time
+        elif old != row:
+            c = self.clashes.setdefault(key, [(self.first_log[key], old)])
+            c.append((log_time, row))
+
+    def get(self, name: object, stamp: float, before: float) -> tuple[tuple[float, ...] | None, bool]:
+        """(row or None if not logged, whether it was ambiguous)."""
+        key = (name, stamp)
+        c = self.clashes.get(key)
+        if c is None:
+            return self.rows.get(key), False
+        fit = [r for lt, r in sorted(c, key=lambda x: x[0]) if lt <= before]
+        return (fit[-1] if fit else c[-1][1]), True
+
+
 @dataclass
 class _Tick:
     t: float
@@ -142,23 +198,36 @@ class _Tick:
     entries: list[tuple[int, float, float, int]]  # id, vx, vy, branch code
 
 
-def _collect(runlog: RunLog) -> tuple[dict[int, _Stream], list[int], _Stream, dict[str, _Stream], list[_Tick], int]:
+@dataclass
+class _Collected:
+    states: dict[int, _Stream]
+    order: list[int]  # UAV ids in the order first heard, as the daemon's slots
+    target: _Stream
+    obstacles: dict[str, _Stream]
+    ticks: list[_Tick]
+    bad: int
+    state_by_stamp: _ByStamp = field(default_factory=_ByStamp)
+    target_by_stamp: _ByStamp = field(default_factory=_ByStamp)
+    obstacle_by_stamp: _ByStamp = field(default_factory=_ByStamp)
+    records: dict[float, tuple[float, wire.TickInputs]] = field(default_factory=dict)  # tick t -> (log time, record)
+    record_clashes: int = 0
+
+
+def _collect(runlog: RunLog) -> _Collected:
     keys = wire.Keys(runlog.prefix)
     p = keys.prefix + "/"
-    states: dict[int, _Stream] = {}
-    order: list[int] = []  # UAV ids in the order first heard, as the daemon's slots
-    target = _Stream()
-    obstacles: dict[str, _Stream] = {}
+    c = _Collected(states={}, order=[], target=_Stream(), obstacles={}, ticks=[], bad=0)
+    states, order, target, obstacles = c.states, c.order, c.target, c.obstacles
     ticks: dict[float, _Tick] = {}
-    bad = 0
 
-    def state(uid: int, lt: float, row: tuple[float, ...]) -> None:
+    def state(uid: int, lt: float, stamp: float, row: tuple[float, ...]) -> None:
         s = states.get(uid)
         if s is None:
             s = states[uid] = _Stream()
             order.append(uid)
         s.t.append(lt)
         s.rows.append(row)
+        c.state_by_stamp.add(uid, stamp, lt, row)
 
     def tick(t: float, lt: float, entry: tuple[int, float, float, int]) -> None:
         k = ticks.get(t)
@@ -173,20 +242,28 @@ def _collect(runlog: RunLog) -> tuple[dict[int, _Stream], list[int], _Stream, di
         try:
             if rest.startswith("state/"):
                 m = wire.decode(s.payload, wire.UavState)
-                state(m.id, s.log_time_s, (m.x, m.y, m.vx, m.vy))
+                if rest[len("state/"):] != str(m.id):
+                    raise wire.WireError("key_mismatch", rest)  # the daemon drops these
+                state(m.id, s.log_time_s, m.t, (m.x, m.y, m.vx, m.vy))
             elif rest.startswith("states/"):
                 b = wire.decode(s.payload, wire.StateBatch)
+                if len(set(b.ids)) != len(b.ids):
+                    raise wire.WireError("schema", "duplicate ids")  # the daemon drops these
                 for i, uid in enumerate(b.ids):
-                    state(uid, s.log_time_s, (b.x[i], b.y[i], b.vx[i], b.vy[i]))
+                    state(uid, s.log_time_s, b.t, (b.x[i], b.y[i], b.vx[i], b.vy[i]))
             elif rest == "target":
                 m = wire.decode(s.payload, wire.Target)
                 target.t.append(s.log_time_s)
                 target.rows.append((m.x, m.y, m.vx, m.vy))
+                c.target_by_stamp.add("", m.t, s.log_time_s, (m.x, m.y, m.vx, m.vy))
             elif rest.startswith("obstacle/"):
                 m = wire.decode(s.payload, wire.ObstacleState)
+                if rest[len("obstacle/"):] != m.name:
+                    raise wire.WireError("key_mismatch", rest)
                 o = obstacles.setdefault(m.name, _Stream())
                 o.t.append(s.log_time_s)
                 o.rows.append((m.x, m.y, m.vx, m.vy, m.radius))
+                c.obstacle_by_stamp.add(m.name, m.t, s.log_time_s, (m.x, m.y, m.vx, m.vy, m.radius))
             elif rest.startswith("setpoint/"):
                 m = wire.decode(s.payload, wire.Setpoint)
                 tick(m.t, s.log_time_s, (m.id, m.vx, m.vy, _BRANCH[m.branch]))
@@ -194,19 +271,30 @@ def _collect(runlog: RunLog) -> tuple[dict[int, _Stream], list[int], _Stream, di
                 b = wire.decode(s.payload, wire.SetpointBatch)
                 for i, uid in enumerate(b.ids):
                     tick(b.t, s.log_time_s, (uid, b.vx[i], b.vy[i], b.branch[i]))
+            elif rest.startswith("inputs/"):
+                r = wire.decode(s.payload, wire.TickInputs)
+                old = c.records.get(r.t)
+                if old is None:
+                    c.records[r.t] = (s.log_time_s, r)
+                elif old[1] != r:
+                    c.record_clashes += 1  # two shards with one tick time: which setpoints are whose is unknown
         except wire.WireError:
-            bad += 1  # the daemon would have dropped it too
+            c.bad += 1  # the daemon would have dropped it too
     for st in states.values():
         st.freeze()
     target.freeze()
     for o in obstacles.values():
         o.freeze()
-    return states, order, target, obstacles, sorted(ticks.values(), key=lambda k: k.t), bad
+    c.ticks = sorted(ticks.values(), key=lambda k: k.t)
+    return c
 
 
-def _inputs_at(when: float, states: dict[int, _Stream], order: list[int], target: _Stream,
-               obstacles: dict[str, _Stream], g: Guidance):
+_Inputs = tuple[list[int], np.ndarray, "tuple[float, ...] | None", np.ndarray]
+
+
+def _inputs_at(when: float, c: _Collected, g: Guidance) -> _Inputs:
     """What the daemon would have used at ``when``: ids, positions (L, 2), target row or None, obstacles (M, 5)."""
+    states, order, target, obstacles = c.states, c.order, c.target, c.obstacles
     ids, q = [], []
     for uid in order:
         got = states[uid].at(when)
@@ -237,8 +325,48 @@ def _inputs_at(when: float, states: dict[int, _Stream], order: list[int], target
     return ids, np.asarray(q, dtype=np.float64).reshape(-1, 2), target_row, np.asarray(rows, dtype=np.float64).reshape(-1, 5)
 
 
-def _recompute(when: float, params: law.LawParams, *streams) -> tuple[dict[int, tuple[float, float, int]], bool]:  # noqa: ANN002
-    ids, q, target_row, obs = _inputs_at(when, *streams)
+def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tuple[_Inputs | None, str, int]:
+    """The samples a :class:`wire.TickInputs` names, as the daemon gave them to the law.
+
+    Returns (inputs, '', ambiguous) or (None, what is missing, ambiguous). Positions are
+    dead-reckoned exactly as the daemon did: x + vx * age with the recorded age.
+    """
+    ids = rec.ids()
+    ambiguous = 0
+    q = np.empty((len(ids), 2))
+    ex = dict(zip(rec.extrapolated, rec.extrapolated_age_s))
+    get = c.state_by_stamp.get
+    for k, (uid, stamp) in enumerate(zip(ids, rec.stamps())):
+        row, amb = get(uid, stamp, before)
+        if row is None:
+            return None, f"state of UAV {uid} stamped {stamp!r}", ambiguous
+        ambiguous += amb
+        x, y, vx, vy = row
+        age = ex.get(uid)
+        if age is not None:
+            x, y = x + vx * age, y + vy * age
+        q[k] = (x, y)
+    target_row = None
+    if rec.target_t is not None:
+        target_row, amb = c.target_by_stamp.get("", rec.target_t, before)
+        ambiguous += amb
+        if target_row is None:
+            return None, f"target sample stamped {rec.target_t!r}", ambiguous
+    rows = []
+    for name, stamp, age in zip(rec.obstacles, rec.obstacle_t, rec.obstacle_age_s):
+        row, amb = c.obstacle_by_stamp.get(name, stamp, before)
+        ambiguous += amb
+        if row is None:
+            return None, f"obstacle {name!r} stamped {stamp!r}", ambiguous
+        x, y, vx, vy, r = row
+        if age > 0:
+            x, y = x + vx * age, y + vy * age
+        rows.append((x, y, vx, vy, r))
+    return (ids, q, target_row, np.asarray(rows, dtype=np.float64).reshape(-1, 5)), "", ambiguous
+
+
+def _evaluate(inputs: _Inputs, params: law.LawParams) -> tuple[dict[int, tuple[float, float, int]], bool]:
+    ids, q, target_row, obs = inputs
     if target_row is None:
         return {uid: (0.0, 0.0, HOLD) for uid in ids}, True
     if not ids:
@@ -248,26 +376,54 @@ def _recompute(when: float, params: law.LawParams, *streams) -> tuple[dict[int, 
             for i, uid in enumerate(ids)}, False
 
 
-def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: float = 0.005) -> CheckReport:
-    """Recompute every recorded setpoint tick of a run log; see the module doc."""
+def _recompute(when: float, params: law.LawParams, c: _Collected, g: Guidance) -> tuple[dict[int, tuple[float, float, int]], bool]:
+    return _evaluate(_inputs_at(when, c, g), params)
+
+
+def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: float = 0.005,
+              use_records: bool = True) -> CheckReport:
+    """Recompute every recorded setpoint tick of a run log; see the module doc.
+
+    use_records: use the daemon's TickInputs records where the log has them (exact); False
+    rebuilds every tick from receive times, as for a log without them.
+    """
     if not runlog.prefix:
         raise RunLogError(f"{runlog.path}: the log names no Zenoh prefix in its metadata")
     report = CheckReport(log=str(runlog.path), scenario=scenario.path or scenario.name, tol_mps=tol, window_s=window_s)
     if runlog.truncated:
         report.problems.append("the log is truncated; its complete part was checked")
-    states, order, target, obstacles, ticks, bad = _collect(runlog)
-    if bad:
-        report.problems.append(f"{bad} malformed payloads skipped (the daemon drops them too)")
-    if not ticks:
+    c = _collect(runlog)
+    if c.bad:
+        report.problems.append(f"{c.bad} malformed payloads skipped (the daemon drops them too)")
+    if c.record_clashes:
+        report.problems.append(f"{c.record_clashes} tick times carry two different input records (two shards?): "
+                               "the first one was used")
+    if not c.ticks:
         raise RunLogError(f"{runlog.path}: no setpoints in this log (keys {runlog.prefix}/setpoint/* or setpoints/*): "
                           "nothing to check")
     params = scenario.law_params
-    streams = (states, order, target, obstacles, scenario.guidance)
+    g = scenario.guidance
     first_log = min(s.log_time_s for s in runlog.samples)
     names = ("tracking", "repelling", "hold")
-    for tk in ticks:
+    missing_first = ""
+    ambiguous = 0
+    for tk in c.ticks:
         report.ticks += 1
-        expected, held = _recompute(tk.t, params, *streams)
+        exact = False
+        got = c.records.get(tk.t) if use_records else None
+        if got is not None:
+            inputs, missing, amb = _inputs_recorded(got[1], got[0], c)
+            ambiguous += amb
+            if inputs is None:
+                report.inputs_not_in_log += 1
+                missing_first = missing_first or f"t = {tk.log_time - first_log:.3f} s: {missing}"
+            else:
+                exact = True
+                expected, held = _evaluate(inputs, params)
+        if not exact:
+            expected, held = _recompute(tk.t, params, c, g)
+        report.exact_ticks += int(exact)
+        report.reconstructed_ticks += int(not exact)
         report.hold_ticks += int(held)
         alternatives: list[dict[int, tuple[float, float, int]]] | None = None
         for uid, vx, vy, br in tk.entries:
@@ -280,11 +436,11 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
                 return math.hypot(e[0] - vx, e[1] - vy), e[2] != br, e
 
             d = diff(expected)
-            if d is None or d[0] > tol or d[1]:
+            if not exact and (d is None or d[0] > tol or d[1]):
                 if window_s > 0:
                     if alternatives is None:
-                        alternatives = [_recompute(tk.t - window_s, params, *streams)[0],
-                                        _recompute(tk.t + window_s, params, *streams)[0]]
+                        alternatives = [_recompute(tk.t - window_s, params, c, g)[0],
+                                        _recompute(tk.t + window_s, params, c, g)[0]]
                     for alt in alternatives:
                         a = diff(alt)
                         if a is not None and a[0] <= tol and not a[1]:
@@ -306,6 +462,11 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
                     report.first_difference, report.first_difference_t_s = rec, rel
                 if report.worst is None or dist > report.worst.diff_mps:
                     report.worst = rec
+    if missing_first:
+        report.problems.append(f"first tick whose inputs the log lacks: {missing_first}")
+    if ambiguous:
+        report.problems.append(f"{ambiguous} recorded stamps named two different samples (a sender stamped them "
+                               "alike); the one logged last before the tick's record was used")
     return report
 
 
@@ -337,6 +498,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tol", type=float, default=1e-9, metavar="X", help="m/s; larger differences count (default 1e-9)")
     p.add_argument("--window", type=float, default=0.005, metavar="S",
                    help="receipt-time ambiguity around a tick (default 0.005 s; 0 to disable)")
+    p.add_argument("--by-receive-time", action="store_true",
+                   help="ignore the daemon's per-tick input records (inputs/{shard}) and rebuild every tick's "
+                        "inputs from receive times, as for a log without them")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=cmd_check)
 
@@ -349,7 +513,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     try:
         runlog = read_run_log(args.run_log)
         scenario = load_check_scenario(runlog, args.scenario)
-        report = check_run(runlog, scenario, args.tol, args.window)
+        report = check_run(runlog, scenario, args.tol, args.window, use_records=not args.by_receive_time)
     except (RunLogError, ScenarioError) as exc:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2

@@ -9,7 +9,9 @@ One tick reads top to bottom:
 3. run :func:`guidance.law.evaluate` over every usable UAV, the shard's and the others
    (neighbours matter wherever they are guided from);
 4. publish a :class:`wire.Setpoint` for each of the shard's UAVs (or one
-   :class:`wire.SetpointBatch`), stamped with the tick time and the inputs' age.
+   :class:`wire.SetpointBatch`), stamped with the tick time and the inputs' age;
+5. publish one :class:`wire.TickInputs` naming the samples the tick used (by their
+   stamps), so that ``swarm-guidance check`` can re-run the tick on exactly those.
 
 The daemon keeps nothing a restart would need: everything it uses is the latest sample
 on the network. The choices for stale inputs and shard claims are in ``docs/daemon.md``.
@@ -168,6 +170,14 @@ class TickResult:
     obstacles: np.ndarray
     extrapolated_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     state_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) age of each UAV's own state
+    # which samples the law was given (wire.TickInputs): stamps are the samples' own t
+    law_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (L,) stamp of each law UAV's state
+    law_extrapolated: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (L,)
+    law_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (L,) state age at the tick
+    target_t: float | None = None  # stamp of the target sample used (None on hold)
+    obstacle_names: list[str] = field(default_factory=list)  # (M,) in the rows' order
+    obstacle_t: list[float] = field(default_factory=list)  # (M,) stamps
+    obstacle_age_s: list[float] = field(default_factory=list)  # (M,) dead-reckoning age used, 0 if none
 
 
 class GuidanceDaemon:
@@ -181,6 +191,7 @@ class GuidanceDaemon:
     publish:  "keys" (``setpoint/{id}``), "batch" (``setpoints/{shard}``) or "both".
     clock:    receiver's clock (s) for receipt and staleness; wall_clock stamps ``t``.
     claim_timeout_s: how long :meth:`start` waits for other shards to answer.
+    publish_inputs: put a :class:`wire.TickInputs` per tick on ``inputs/{shard}`` (for ``check``).
 
     Call :meth:`start` (declares everything, refuses a duplicate claim by raising
     :class:`ClaimConflict`), then :meth:`tick_once` or :meth:`run`, then :meth:`close`.
@@ -198,6 +209,7 @@ class GuidanceDaemon:
         wall_clock: Callable[[], float] = time.time,
         metrics_period_s: float = 1.0,
         claim_timeout_s: float = 1.0,
+        publish_inputs: bool = True,
     ) -> None:
         if publish not in ("keys", "batch", "both"):
             raise ValueError(f"publish: expected 'keys', 'batch' or 'both', got {publish!r}")
@@ -213,6 +225,7 @@ class GuidanceDaemon:
         if "/" in self.shard:
             raise ValueError(f"shard {self.shard!r}: one key chunk, no '/'")
         self.publish = publish
+        self.publish_inputs = publish_inputs
         self.period = 1.0 / float(rate_hz or scenario.rates.guidance_hz)
         self.clock = clock
         self.wall_clock = wall_clock
@@ -233,6 +246,7 @@ class GuidanceDaemon:
         self._publishers: dict[int, zenoh.Publisher] = {}
         self._batch_pub: zenoh.Publisher | None = None
         self._metrics_pub: zenoh.Publisher | None = None
+        self._inputs_pub: zenoh.Publisher | None = None
         self._started = False
         self._closed = False
 
@@ -277,6 +291,9 @@ class GuidanceDaemon:
         if self.uav_ids is not None and self.publish in ("keys", "both"):
             for uav in sorted(self.uav_ids):
                 self._publisher(uav)
+        if self.publish_inputs:
+            self._inputs_pub = s.declare_publisher(
+                k.tick_inputs(self.shard), encoding=wire.encoding_of(wire.TickInputs), congestion_control=block)
         self._metrics_pub = s.declare_publisher(k.metrics("guidance", self.shard), encoding=wire.encoding_of(wire.Metrics))
         self._handles.append(lv.declare_token(k.alive_guidance(self.shard)))
         self._started = True
@@ -290,7 +307,7 @@ class GuidanceDaemon:
         self._closed = True
         for h in reversed(self._handles):
             _undeclare(h)
-        for p in list(self._publishers.values()) + [self._batch_pub, self._metrics_pub]:
+        for p in list(self._publishers.values()) + [self._batch_pub, self._metrics_pub, self._inputs_pub]:
             if p is not None:
                 _undeclare(p)
         self._handles.clear()
@@ -384,7 +401,7 @@ class GuidanceDaemon:
                             "dropped": int(np.count_nonzero(~usable)), "own": int(np.count_nonzero(own))}
 
         # --- obstacles: fresh as received; stale dead-reckoned; removed after the expiry
-        obs_rows, obs_age = self._obstacles(now)
+        obs_rows, obs_age, obs_names, obs_t, obs_dr = self._obstacles(now)
 
         # --- target: fresh as received; stale or absent means hold
         tgt = self.inputs.target
@@ -414,10 +431,13 @@ class GuidanceDaemon:
         return TickResult(ids=ids_out, setpoints=setpoints, branch=branch,
                           input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
                           positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
-                          extrapolated_ids=st.ids[extrap], state_age_s=age_law[own][order])
+                          extrapolated_ids=st.ids[extrap], state_age_s=age_law[own][order],
+                          law_t=st.t[usable], law_extrapolated=extrap[usable], law_age_s=age_law,
+                          target_t=None if target_row is None else tgt.payload.t,
+                          obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr)
 
-    def _obstacles(self, now: float) -> tuple[np.ndarray, list[float]]:
-        rows, ages = [], []
+    def _obstacles(self, now: float) -> tuple[np.ndarray, list[float], list[str], list[float], list[float]]:
+        rows, ages, names, stamps, dr = [], [], [], [], []
         for name, latest in list(self.inputs.obstacles.items()):
             a = now - latest.rx
             if a > self.obstacle_expiry_s:
@@ -435,7 +455,10 @@ class GuidanceDaemon:
                 x, y = x + o.vx * a, y + o.vy * a  # dead reckoning from its last velocity
             rows.append((x, y, o.vx, o.vy, o.radius))
             ages.append(a)
-        return np.array(rows, dtype=np.float64).reshape(-1, 5), ages
+            names.append(name)
+            stamps.append(o.t)
+            dr.append(a if a > self.obstacle_stale_s else 0.0)
+        return np.array(rows, dtype=np.float64).reshape(-1, 5), ages, names, stamps, dr
 
     def _log_state_transitions(self, ids: np.ndarray, age: np.ndarray, extrap: np.ndarray, usable: np.ndarray) -> None:
         extrap_now = set(ids[extrap].tolist())
@@ -499,6 +522,29 @@ class GuidanceDaemon:
                                        input_age_s=r.input_age_s.tolist())
             self._batch_pub.put(wire.encode(batch))
         self.setpoints_published += r.ids.shape[0]
+        if self._inputs_pub is not None and r.ids.shape[0]:
+            self._inputs_pub.put(wire.encode(self.tick_inputs(r)))
+
+    def tick_inputs(self, r: TickResult) -> wire.TickInputs:
+        """The :class:`wire.TickInputs` record of a tick: which samples, by stamp, the law was given."""
+        ids, stamps = r.law_ids, r.law_t
+        n = ids.shape[0]
+        if n:
+            cut = np.flatnonzero(np.diff(ids) != 1) + 1  # runs of consecutive ids
+            starts = np.concatenate(([0], cut))
+            id_runs = np.column_stack((ids[starts], np.diff(np.concatenate((starts, [n]))))).ravel().tolist()
+            cut = np.flatnonzero(stamps[1:] != stamps[:-1]) + 1  # runs of one stamp (a batch)
+            starts = np.concatenate(([0], cut))
+            state_t = stamps[starts].tolist()
+            state_n = np.diff(np.concatenate((starts, [n]))).tolist()
+        else:
+            id_runs, state_t, state_n = [], [], []
+        ex = r.law_extrapolated
+        return wire.TickInputs(
+            t=r.t, shard=self.shard, id_runs=id_runs, state_t=state_t, state_n=state_n,
+            extrapolated=ids[ex].tolist(), extrapolated_age_s=r.law_age_s[ex].tolist(),
+            target_t=r.target_t, reason=r.reason, obstacles=list(r.obstacle_names),
+            obstacle_t=list(r.obstacle_t), obstacle_age_s=list(r.obstacle_age_s))
 
     def tick_once(self, now: float | None = None, t: float | None = None) -> TickResult:
         """One tick: compute at ``now`` (default: the clock), publish, count; return what it did."""
@@ -623,6 +669,9 @@ def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
                                                        "instead of per-UAV keys (same as --publish batch)")
     p.add_argument("--publish", choices=["keys", "batch", "both"], help="where setpoints go (default: keys)")
     p.add_argument("--rate", type=float, metavar="HZ", help="tick rate (default: the scenario's rates.guidance_hz)")
+    p.add_argument("--no-inputs", dest="publish_inputs", action="store_false",
+                   help="do not publish the per-tick TickInputs record on inputs/{shard} (check then falls back "
+                        "to receipt times)")
     p.add_argument("--count", type=int, metavar="N", help="override the scenario's swarm size")
     p.add_argument("--metrics-period", type=float, default=1.0, metavar="S", help="metrics report period (default 1 s)")
     p.add_argument("--claim-timeout", type=float, default=1.0, metavar="S",
@@ -660,7 +709,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         try:
             daemon = GuidanceDaemon(scenario, session, uav_ids=uav_ids, shard=args.shard, publish=publish,
                                     rate_hz=args.rate, metrics_period_s=args.metrics_period,
-                                    claim_timeout_s=args.claim_timeout)
+                                    claim_timeout_s=args.claim_timeout, publish_inputs=args.publish_inputs)
             try:
                 daemon.start()
             except ClaimConflict as exc:

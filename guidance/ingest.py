@@ -44,8 +44,9 @@ _MAX_LOGGED_KEYS = 10_000
 class StateTable:
     """Latest valid state of every UAV heard of, as growable columns.
 
-    ``ids[k]``, ``pos[k]`` (m), ``vel[k]`` (m/s) and ``rx[k]`` (receipt time, s on the
-    receiver's clock) describe slot k; ``slot`` maps a UAV id to its slot. Slots are
+    ``ids[k]``, ``pos[k]`` (m), ``vel[k]`` (m/s), ``rx[k]`` (receipt time, s on the
+    receiver's clock) and ``t[k]`` (the sample's own stamp, its sender's ``t``, which names
+    the sample in a run log) describe slot k; ``slot`` maps a UAV id to its slot. Slots are
     never reused, so a restarted daemon and a running one agree on nothing but ids.
     """
 
@@ -56,6 +57,7 @@ class StateTable:
         self._pos = np.zeros((capacity, 2))
         self._vel = np.zeros((capacity, 2))
         self._rx = np.full(capacity, -np.inf)
+        self._t = np.zeros(capacity)
 
     def _grow(self, need: int) -> None:
         cap = self._ids.shape[0]
@@ -66,6 +68,7 @@ class StateTable:
         self._pos = np.concatenate([self._pos, np.zeros((new - cap, 2))])
         self._vel = np.concatenate([self._vel, np.zeros((new - cap, 2))])
         self._rx = np.concatenate([self._rx, np.full(new - cap, -np.inf)])
+        self._t = np.concatenate([self._t, np.zeros(new - cap)])
 
     def slots_for(self, ids: np.ndarray) -> np.ndarray:
         """Slots of ``ids``, creating slots for ids not seen before."""
@@ -83,18 +86,33 @@ class StateTable:
             self.n += len(new)
         return out
 
-    def update(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray) -> None:
-        """Store rows (unique ids) received at ``rx``; a row older than the stored one is ignored."""
-        self.update_slots(self.slots_for(ids), pos, vel, rx)
+    def update(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray,
+               t: float | np.ndarray = 0.0) -> None:
+        """Store rows (unique ids) received at ``rx``, stamped ``t``; a row older than the stored one is ignored."""
+        self.update_slots(self.slots_for(ids), pos, vel, rx, t)
 
-    def update_slots(self, slots: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray) -> None:
+    def update_slots(self, slots: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray,
+                     t: float | np.ndarray = 0.0) -> None:
         """Like :meth:`update`, for rows whose slots are known."""
+        if np.ndim(rx) == 0:
+            # One receipt time for every row (a batch): one comparison decides for all.
+            # Rows are newer than what they replace unless a later sample of the same UAV
+            # came by another key (rare): then fall back to row-wise selection.
+            stored = self._rx[slots]
+            if slots.shape[0] and stored.max() <= rx:
+                self._pos[slots] = pos
+                self._vel[slots] = vel
+                self._rx[slots] = rx
+                self._t[slots] = t
+                return
         rx = np.broadcast_to(np.asarray(rx, dtype=np.float64), slots.shape)
+        t = np.broadcast_to(np.asarray(t, dtype=np.float64), slots.shape)
         newer = self._rx[slots] <= rx
         slots = slots[newer]
         self._pos[slots] = pos[newer]
         self._vel[slots] = vel[newer]
         self._rx[slots] = rx[newer]
+        self._t[slots] = t[newer]
 
     @property
     def ids(self) -> np.ndarray:
@@ -111,6 +129,10 @@ class StateTable:
     @property
     def rx(self) -> np.ndarray:
         return self._rx[: self.n]
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._t[: self.n]
 
 
 @dataclass
@@ -191,6 +213,7 @@ class Inputs:
         ids: list[int] = []
         rows: list[tuple[float, float, float, float]] = []
         rxs: list[float] = []
+        ts: list[float] = []
         last_chunk = self.keys.last_chunk
         decode, UavState, WireError = wire.decode, wire.UavState, wire.WireError
         for (kind, key), (raw, rx) in pending.items():
@@ -202,6 +225,7 @@ class Inputs:
                     ids.append(s.id)
                     rows.append((s.x, s.y, s.vx, s.vy))
                     rxs.append(rx)
+                    ts.append(s.t)
                 elif kind == KIND_BATCH:
                     self._take_batch(key, raw, rx)
                 elif kind == KIND_TARGET:
@@ -214,7 +238,8 @@ class Inputs:
             valid += 1
         if ids:
             cols = np.asarray(rows, dtype=np.float64)
-            self.states.update(np.asarray(ids, dtype=np.int64), cols[:, 0:2], cols[:, 2:4], np.asarray(rxs))
+            self.states.update(np.asarray(ids, dtype=np.int64), cols[:, 0:2], cols[:, 2:4], np.asarray(rxs),
+                               np.asarray(ts))
         self.decoded += valid
         return valid
 
@@ -233,7 +258,7 @@ class Inputs:
                 self._batch_slots[key] = (ids, slots)
         pos = np.stack([np.asarray(b.x, dtype=np.float64), np.asarray(b.y, dtype=np.float64)], axis=1)
         vel = np.stack([np.asarray(b.vx, dtype=np.float64), np.asarray(b.vy, dtype=np.float64)], axis=1)
-        self.states.update_slots(slots, pos.reshape(-1, 2), vel.reshape(-1, 2), rx)
+        self.states.update_slots(slots, pos.reshape(-1, 2), vel.reshape(-1, 2), rx, b.t)
 
     def _take_obstacle(self, key: str, raw: bytes, rx: float) -> None:
         o = wire.decode(raw, wire.ObstacleState)

@@ -49,6 +49,7 @@ _SCHEMA_BY_CHUNK = {
     "setpoint": wire.Setpoint,
     "states": wire.StateBatch,
     "setpoints": wire.SetpointBatch,
+    "inputs": wire.TickInputs,
     "target": wire.Target,
     "obstacle": wire.ObstacleState,
     "status": wire.VehicleStatus,

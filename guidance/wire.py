@@ -12,6 +12,7 @@ Key space (``prefix`` defaults to ``swarm/{scenario name}``)::
     {prefix}/setpoint/{id}           Setpoint      daemon, per UAV
     {prefix}/states/{source}         StateBatch    batched states (large swarms)
     {prefix}/setpoints/{shard}       SetpointBatch batched setpoints of a shard
+    {prefix}/inputs/{shard}          TickInputs    daemon: which samples each tick used
     {prefix}/target                  Target        world, replay, or a target vehicle
     {prefix}/obstacle/{name}         ObstacleState world or replay
     {prefix}/status/{id}             VehicleStatus adapter: lifecycle phase
@@ -38,6 +39,7 @@ __all__ = [
     "Setpoint",
     "StateBatch",
     "SetpointBatch",
+    "TickInputs",
     "Target",
     "ObstacleState",
     "VehicleStatus",
@@ -221,6 +223,77 @@ class SetpointBatch(_Columns, kw_only=True):
             raise ValueError("schema: column `branch` length differs from `ids`")
 
 
+class TickInputs(_Payload, kw_only=True):
+    """Which input samples one daemon tick used, so that ``check`` can select exactly those.
+
+    Put by a daemon shard once per tick on ``{prefix}/inputs/{shard}``, right after the
+    tick's setpoints. ``t`` is the tick time, the ``t`` of that tick's setpoints. Every
+    other time here is a sample's own ``t`` (its sender's stamp), which names the sample in
+    a log; JSON floats round-trip exactly, so stamps compare with ``==``. Ages are the
+    receiver's (the daemon's clock), used for dead reckoning.
+
+    id_runs:   the UAVs in the law's computation, in the law's row order, as runs of
+               consecutive ids: ``[first, count, first, count, ...]`` lists ``first``,
+               ``first + 1``, ... ``first + count - 1`` (a batch of ids 1..10,000 is
+               ``[1, 10000]``).
+    state_t, state_n: the stamps of the states used, run-length coded in that same order:
+               the next ``state_n[k]`` UAVs used samples stamped ``state_t[k]``.
+    extrapolated, extrapolated_age_s: the UAVs whose state was dead-reckoned, and the
+               age used: position = x + vx * age (stale_s < age <= 2 stale_s).
+    target_t:  the stamp of the target sample used; None when the tick held (``reason``).
+    obstacles, obstacle_t, obstacle_age_s: the obstacles in the law's row order, the stamp
+               of each sample used, and the dead-reckoning age used (0: as received).
+    """
+
+    KIND = "tick-inputs"
+    shard: str
+    id_runs: list[Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]]
+    state_t: list[float]
+    state_n: list[Annotated[int, msgspec.Meta(ge=1)]]
+    extrapolated: list[Id] = msgspec.field(default_factory=list)
+    extrapolated_age_s: list[float] = msgspec.field(default_factory=list)
+    target_t: float | None = None
+    reason: str = ""
+    obstacles: list[Name] = msgspec.field(default_factory=list)
+    obstacle_t: list[float] = msgspec.field(default_factory=list)
+    obstacle_age_s: list[float] = msgspec.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        runs = self.id_runs
+        if len(runs) % 2:
+            raise ValueError("schema: `id_runs` must hold (first, count) pairs")
+        counts = runs[1::2]
+        if any(c < 1 for c in counts) or any(f + c - 1 > 2**31 - 1 for f, c in zip(runs[0::2], counts)):
+            raise ValueError("schema: `id_runs` has an empty run or an id out of range")
+        if len(self.state_t) != len(self.state_n) or sum(self.state_n) != sum(counts):
+            raise ValueError("schema: `state_t`/`state_n` do not cover the ids")
+        if len(self.extrapolated) != len(self.extrapolated_age_s):
+            raise ValueError("schema: `extrapolated_age_s` length differs from `extrapolated`")
+        if not (len(self.obstacles) == len(self.obstacle_t) == len(self.obstacle_age_s)):
+            raise ValueError("schema: obstacle columns differ in length")
+        for name in ("state_t", "extrapolated_age_s", "obstacle_t", "obstacle_age_s"):
+            if not all(map(math.isfinite, getattr(self, name))):
+                raise ValueError(f"non_finite: column `{name}`")
+        if self.target_t is not None and not math.isfinite(self.target_t):
+            raise ValueError("non_finite: `target_t`")
+
+    def ids(self) -> list[int]:
+        """The UAV ids in the law's row order (``id_runs`` expanded)."""
+        out: list[int] = []
+        runs = self.id_runs
+        for first, count in zip(runs[0::2], runs[1::2]):
+            out.extend(range(first, first + count))
+        return out
+
+    def stamps(self) -> list[float]:
+        """The state stamp of each UAV of :meth:`ids` (``state_t`` expanded)."""
+        out: list[float] = []
+        for t, n in zip(self.state_t, self.state_n):
+            out.extend([t] * n)
+        return out
+
+
 class VehicleStatus(_Payload, kw_only=True):
     """An adapter's lifecycle phase for one vehicle (see docs/bridge.md)."""
 
@@ -311,6 +384,9 @@ class Keys:
 
     def setpoint_batch(self, shard: str) -> str:
         return f"{self.prefix}/setpoints/{shard}"
+
+    def tick_inputs(self, shard: str) -> str:
+        return f"{self.prefix}/inputs/{shard}"
 
     @property
     def target(self) -> str:
