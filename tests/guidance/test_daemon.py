@@ -413,3 +413,95 @@ def test_an_overrunning_tick_is_counted_and_slots_skipped(sessions):
     assert d.last_counts["own"] == n
     assert d.overruns > 0 and d.missed_ticks > 0
     assert d.ticks + d.missed_ticks == pytest.approx(250, abs=3)
+
+
+# ----------------------------------------------------------------------------- the per-tick input record
+def test_tick_inputs_name_the_samples_each_tick_used(sessions):
+    """wire.TickInputs on inputs/{shard}: the law's UAVs in order, each sample's stamp, the ages dead-reckoned."""
+    sc = scenario_for_test(stale_s=0.5, target_stale_s=100.0, obstacle_stale_s=0.5, obstacle_expiry_s=2.0)
+    keys = wire.Keys(sc.prefix)
+    net = sessions()
+    records: list[wire.TickInputs] = []
+    encodings: set[str] = set()
+
+    def on_inputs(s: zenoh.Sample) -> None:
+        encodings.add(str(s.encoding))
+        records.append(wire.decode(s.payload.to_bytes(), wire.TickInputs))
+
+    sub = net.declare_subscriber(keys.tick_inputs("*"), on_inputs)
+    clock = SettableClock(1000.0)
+
+    def put_state(i: int, stamp: float, x: float) -> None:
+        net.put(keys.state(i), wire.encode(wire.UavState(t=stamp, id=i, x=x, y=0.0, vx=1.0, vy=0.5)))
+
+    def put_batch(stamp: float) -> None:
+        ids = list(range(10, 15))
+        net.put(keys.state_batch("b"), wire.encode(wire.StateBatch(
+            t=stamp, ids=ids, x=[0.3 * i for i in ids], y=[1.0] * 5, z=[0.0] * 5, vx=[0.0] * 5, vy=[0.0] * 5,
+            vz=[0.0] * 5)))
+
+    def put_obstacle(name: str, stamp: float) -> None:
+        net.put(keys.obstacle(name), wire.encode(wire.ObstacleState(t=stamp, name=name, x=0.5, y=0.5 if name == "a" else -2,
+                                                                     vx=-1.0, vy=0.0, radius=0.2)))
+
+    with GuidanceDaemon(sc, sessions(), uav_ids=[1, 2, 10], clock=clock, claim_timeout_s=0.2) as d:
+        put_state(1, 4000.1, 0.0)
+        put_state(2, 4000.2, 2.0)
+        wait_until(lambda: received(d) == 2, what="per-UAV states")
+        d.tick_once()  # no target yet: holds, and gives UAVs 1 and 2 the first slots
+        wait_until(lambda: len(records) == 1, what="the hold tick's record")
+        assert records[0].target_t is None and records[0].reason == "no target received yet"
+        assert records[0].ids() == [1, 2] and records[0].stamps() == [4000.1, 4000.2]
+        put_batch(5000.0)
+        net.put(keys.target, wire.encode(wire.Target(t=4001.0, x=5.0, y=5.0, vx=0.0, vy=0.0)))
+        put_obstacle("a", 4002.0)
+        put_obstacle("b", 4002.5)
+        wait_until(lambda: received(d) == 6, what="inputs at t=1000")
+        clock.t = 1000.6  # everything again but UAV 1 and obstacle a, with new stamps
+        put_state(2, 4010.2, 2.0)
+        put_batch(5010.0)
+        net.put(keys.target, wire.encode(wire.Target(t=4011.0, x=5.0, y=5.0, vx=0.0, vy=0.0)))
+        put_obstacle("b", 4012.5)
+        wait_until(lambda: received(d) == 10, what="inputs at t=1000.6")
+        clock.t = 1000.8
+        r = d.tick_once()
+        wait_until(lambda: len(records) == 2, what="the second tick's record")
+        rec = records[1]
+        assert encodings == {wire.encoding_of(wire.TickInputs)}
+        assert rec.t == r.t and rec.shard == d.shard and rec.reason == ""
+        assert rec.id_runs == [1, 2, 10, 5]  # slot order: 1, 2 (first heard), then the batch
+        assert rec.ids() == r.law_ids.tolist() == [1, 2, 10, 11, 12, 13, 14]
+        assert rec.state_t == [4000.1, 4010.2, 5010.0] and rec.state_n == [1, 1, 5]  # one run for the batch
+        assert rec.extrapolated == [1] and rec.extrapolated_age_s == [1000.8 - 1000.0]
+        assert rec.target_t == 4011.0
+        assert rec.obstacles == ["a", "b"] and rec.obstacle_t == [4002.0, 4012.5]
+        assert rec.obstacle_age_s == [1000.8 - 1000.0, 0.0]
+        # The record and the samples it names give the law's inputs exactly.
+        q = np.array([[0.0 + 1.0 * rec.extrapolated_age_s[0], 0.0 + 0.5 * rec.extrapolated_age_s[0]], [2.0, 0.0]]
+                     + [[0.3 * i, 1.0] for i in range(10, 15)])
+        np.testing.assert_array_equal(r.positions, q)
+        a = rec.obstacle_age_s[0]
+        np.testing.assert_array_equal(r.obstacles, [[0.5 - 1.0 * a, 0.5, -1.0, 0.0, 0.2], [0.5, -2, -1.0, 0.0, 0.2]])
+    sub.undeclare()
+
+
+def test_tick_inputs_can_be_turned_off(sessions):
+    sc = scenario_for_test()
+    keys = wire.Keys(sc.prefix)
+    net = sessions()
+    got: list[str] = []
+    sub = net.declare_subscriber(keys.tick_inputs("*"), lambda s: got.append(str(s.key_expr)))
+    out = Collector(net, keys)
+    for publish_inputs in (False, True):
+        with GuidanceDaemon(sc, sessions(), clock=SettableClock(), publish_inputs=publish_inputs,
+                            claim_timeout_s=0.2) as d:
+            World(net, keys).states([1], [[0.0, 0.0]], [[0.0, 0.0]])
+            wait_until(lambda: received(d) >= 1, what="a state")
+            r = d.tick_once()
+            out.wait_tick(r.t, [1])
+            if publish_inputs:
+                wait_until(lambda: got == [keys.tick_inputs(d.shard)], what="the record")
+            else:
+                time.sleep(0.2)
+                assert got == []
+    sub.undeclare()
