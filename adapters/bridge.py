@@ -1,13 +1,18 @@
 """The bridge: each vehicle's lifecycle, telemetry to Zenoh, setpoints to MAVLink.
 
 One ``Bridge`` runs many ``VehicleBridge``s in one thread: a selector wakes it when a
-link has data, and a fixed-rate tick (``rates.setpoint_hz``, default 20 Hz) steps every
-vehicle. One tick of one vehicle reads top to bottom::
+link has data or a fresh setpoint arrived on Zenoh, and a fixed-rate tick
+(``rates.setpoint_hz``, default 20 Hz) steps every vehicle. A fresh setpoint for a vehicle
+that is ``flying`` is forwarded at once (``VehicleBridge.forward``), not on the next tick;
+the tick resends the latest setpoint only to vehicles that had no fresh one forwarded for
+``RESEND_AFTER`` periods, so the stream never gaps and its rate stays the daemon's (not
+double). One tick of one vehicle reads top to bottom::
 
     link.service()          resend commands, heartbeat to the vehicle
     link checks             heartbeat age -> link_lost; reboot or unexpected disarm -> restart
     phase step              the lifecycle (adapters.lifecycle): commands, confirmations, failsafes
-    stream                  SET_POSITION_TARGET_LOCAL_NED (velocity, type_mask 3527), vz from altitude hold
+    stream                  SET_POSITION_TARGET_LOCAL_NED (velocity, type_mask 3527), vz from altitude hold,
+                            unless a fresh setpoint was forwarded within RESEND_AFTER periods
     status                  VehicleStatus on every transition and at 1 Hz
 
 Telemetry is published as it arrives: each GLOBAL_POSITION_INT becomes a UavState in the
@@ -32,11 +37,18 @@ from adapters.urls import LinkUrl, default_url, parse_url
 from adapters.zenoh_io import ZenohIO
 from guidance import wire
 
-__all__ = ["VehicleSpec", "vehicles_from_scenario", "VehicleBridge", "Bridge"]
+__all__ = ["VehicleSpec", "vehicles_from_scenario", "VehicleBridge", "Bridge", "RESEND_AFTER", "RESEND_MIN"]
 
 log = logging.getLogger("adapters.bridge")
 
 # Results after which retrying the same command is pointless: report them at once.
+# The tick resends the latest setpoint to a vehicle when no fresh one was forwarded to it for
+# RESEND_AFTER setpoint periods (the daemon's own stream, with up to 0.2 period of jitter,
+# then needs no resend), and at most once per RESEND_MIN periods (so a resend stream runs
+# at the tick rate). Worst gap at the vehicle: about (1 + RESEND_AFTER) periods.
+RESEND_AFTER = 1.2
+RESEND_MIN = 0.75
+
 _FINAL_DENIALS = {"MAV_RESULT_DENIED", "MAV_RESULT_UNSUPPORTED", "COMMAND_DENIED", "UNSUPPORTED",
                   "COMMAND_DENIED_NOT_LANDED", "COMMAND_DENIED_LANDED_STATE_UNKNOWN"}
 
@@ -122,6 +134,11 @@ class VehicleBridge:
         self._sp_base = 0.0  # setpoint ages count from here while none has arrived since it
         self._next_open = 0.0
         self._alive = False
+        self.period = 1.0 / scenario.rates.setpoint_hz
+        self._last_send = -math.inf  # monotonic time of the last SET_POSITION_TARGET_LOCAL_NED
+        self._last_forward = -math.inf  # ... of the last one forwarded at once for a fresh setpoint
+        self.forwarded = 0  # setpoints forwarded on arrival
+        self.resent = 0  # setpoints sent by the tick (resends and the non-flying phases' stream)
 
     # ------------------------------------------------------------------ telemetry -> Zenoh
     def _on_position(self, t) -> None:
@@ -415,6 +432,15 @@ class VehicleBridge:
         self.done = True
 
     # ------------------------------------------------------------------ setpoint stream
+    def forward(self, now: float) -> bool:
+        """A fresh setpoint arrived: send it now if this vehicle streams guidance (``flying``)."""
+        if self.done or self.stop_requested or self.lc.phase != "flying" or not self.link.is_open:
+            return False
+        self._send(now)
+        self._last_forward = now
+        self.forwarded += 1
+        return True
+
     def _stream(self, now: float) -> None:
         ph = self.lc.phase
         if ph == "stopping":
@@ -422,6 +448,13 @@ class VehicleBridge:
                 return
         elif ph not in ("pre_offboard", "entering_offboard", "flying", "hover"):
             return
+        if now - self._last_forward < RESEND_AFTER * self.period or now - self._last_send < RESEND_MIN * self.period:
+            return  # the daemon's own stream is flowing (forwarded at once), or this vehicle was just sent to
+        self._send(now)
+        self.resent += 1
+
+    def _send(self, now: float) -> None:
+        ph = self.lc.phase
         vx = vy = 0.0
         if ph == "flying":
             sp = self.io.setpoints.get(self.id)
@@ -431,6 +464,7 @@ class VehicleBridge:
         vd = altitude_hold(alt, self.spec.altitude_m, self.cfg.altitude_kp, self.cfg.vz_max_mps) if math.isfinite(alt) else 0.0
         vn, ve, vd0 = self.rot.to_vehicle(vx, vy, 0.0)
         self.link.send_velocity(vn, ve, vd0 + vd)
+        self._last_send = now
 
 
 class Bridge:
@@ -446,13 +480,16 @@ class Bridge:
                                        telemetry_hz=scenario.rates.telemetry_hz), scenario, self.io)
             for s in specs
         ]
+        self.by_id = {v.id: v for v in self.vehicles}
         self.ticks = 0
         self.overruns = 0
         self.tick_time_max = 0.0
+        self.wakeups = 0
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> int:
         """Run until ``stop`` is set (then stop every vehicle in a controlled way) or ``duration_s`` passes."""
         sel = selectors.DefaultSelector()
+        sel.register(self.io.wake_fd(), selectors.EVENT_READ, None)  # data None: fresh setpoints
         registered: dict[VehicleBridge, int] = {}
         t0 = time.monotonic()
         cpu0 = time.process_time()
@@ -470,11 +507,14 @@ class Bridge:
                 if stopping and all(v.done for v in self.vehicles):
                     break
                 timeout = max(0.0, next_tick - time.monotonic())
-                if registered:
-                    for key, _ in sel.select(timeout):
+                fresh = False
+                for key, _ in sel.select(timeout):
+                    if key.data is None:
+                        fresh = True
+                    else:
                         key.data.link.pump()
-                else:
-                    time.sleep(timeout)
+                if fresh:
+                    self._forward_fresh()
                 now = time.monotonic()
                 if now < next_tick:
                     continue
@@ -509,6 +549,16 @@ class Bridge:
             self.io.close()
         return 1 if any(v.lc.phase == "error" for v in self.vehicles) else 0
 
+    def _forward_fresh(self) -> None:
+        """Send the fresh setpoints now (this thread owns the links; Zenoh's threads only noted the ids)."""
+        self.wakeups += 1
+        now = time.monotonic()
+        by_id = self.by_id
+        for uid in self.io.take_fresh():
+            v = by_id.get(uid)
+            if v is not None:
+                v.forward(now)
+
     def _metrics(self, win, final: bool = False, t0: float = 0.0, cpu0: float = 0.0):
         now, cpu = time.monotonic(), time.process_time()
         sent = sum(v.link.setpoints_sent for v in self.vehicles)
@@ -521,6 +571,8 @@ class Bridge:
             "cpu_pct_per_vehicle": round(100.0 * (cpu - c0) / dt / n, 3),
             "setpoint_hz_per_vehicle": round((sent - s0) / dt / n, 2),
             "setpoints_sent": sent,
+            "setpoints_forwarded": sum(v.forwarded for v in self.vehicles),  # at once, on arrival
+            "setpoints_resent": sum(v.resent for v in self.vehicles),  # by the tick
             "ticks": self.ticks,
             "overruns": self.overruns,
             "tick_ms_max": round(1000 * self.tick_time_max, 3),

@@ -5,11 +5,18 @@ callbacks only decode, validate and store the latest setpoint per UAV with its r
 time on this process's monotonic clock (a slow callback would stall the whole session's
 receive path); the bridge's loop reads them. Invalid payloads are dropped and counted by
 reason.
+
+Fresh setpoints wake the bridge: a callback also notes the UAV id in a "fresh" set and,
+if no wake-up is pending yet, writes one byte to a socketpair whose reading end
+(``wake_fd()``) sits in the bridge's selector. The bridge thread then calls
+``take_fresh()`` and forwards those UAVs' setpoints at once. The callbacks never touch a
+MAVLink link.
 """
 
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from collections import Counter
@@ -48,6 +55,12 @@ class ZenohIO:
         self.guidance_tokens: set[str] = set()
         self.guidance_seen = False
         self._lock = threading.Lock()
+        # Fresh setpoints since the bridge last looked, and the wake-up that tells it.
+        self._fresh: set[int] = set()
+        self._wake_pending = False
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
         state_enc = zenoh.Encoding(wire.encoding_of(wire.UavState))
         status_enc = zenoh.Encoding(wire.encoding_of(wire.VehicleStatus))
         self._state_pub = {i: session.declare_publisher(self.keys.state(i), encoding=state_enc) for i in ids}
@@ -79,6 +92,7 @@ class ZenohIO:
             return
         self.received += 1
         self.setpoints[sp.id] = SetpointIn(sp.vx, sp.vy, rx, sp.t, sp.branch)
+        self._note_fresh((sp.id,))
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
         rx = time.monotonic()
@@ -87,10 +101,26 @@ class ZenohIO:
         except wire.WireError as exc:
             self.drops[exc.reason] += 1
             return
+        mine = []
         for i, uid in enumerate(b.ids):
             if uid in self.ids:
                 self.received += 1
                 self.setpoints[uid] = SetpointIn(b.vx[i], b.vy[i], rx, b.t, _BATCH_BRANCH[b.branch[i]])
+                mine.append(uid)
+        if mine:
+            self._note_fresh(mine)
+
+    def _note_fresh(self, ids) -> None:
+        """Mark ``ids`` fresh; wake the bridge thread unless a wake-up is already on its way."""
+        with self._lock:
+            self._fresh.update(ids)
+            wake = not self._wake_pending
+            self._wake_pending = True
+        if wake:
+            try:
+                self._wake_w.send(b"\0")
+            except (BlockingIOError, OSError):  # buffer full (a wake-up is queued anyway) or closed
+                pass
 
     def _on_guidance(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -108,6 +138,27 @@ class ZenohIO:
         if not self.guidance_seen:
             return None
         return bool(self.guidance_tokens)
+
+    # ------------------------------------------------------------------ wake-ups (the bridge's thread)
+    def wake_fd(self) -> int:
+        """A descriptor that turns readable when a fresh setpoint arrived (for the bridge's selector)."""
+        return self._wake_r.fileno()
+
+    def take_fresh(self) -> set[int]:
+        """The UAV ids with a setpoint received since the last call; clears the wake-up.
+
+        The socket is drained before the set is taken, so an id noted after the take always
+        comes with a new wake-up byte (never lost; at worst one spurious wake-up).
+        """
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, InterruptedError, OSError):
+            pass
+        with self._lock:
+            fresh, self._fresh = self._fresh, set()
+            self._wake_pending = False
+        return fresh
 
     # ------------------------------------------------------------------ out (the bridge's thread)
     def publish_state(self, state: wire.UavState) -> None:
@@ -137,3 +188,5 @@ class ZenohIO:
         for p in list(self._state_pub.values()) + list(self._status_pub.values()):
             p.undeclare()
         self._subs = []
+        self._wake_w.close()
+        self._wake_r.close()
