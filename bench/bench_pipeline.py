@@ -1,0 +1,517 @@
+"""Benchmark: pipeline latency from the daemon's tick to SET_POSITION_TARGET_LOCAL_NED at the vehicle.
+
+    /tmp/venv/bin/python bench/bench_pipeline.py --n 10 100 1000 --seconds 5
+
+For each N, real processes on loopback, each started and stopped by its own PID:
+
+* a Zenoh router (``python -m guidance.cli router``) on a free port;
+* the stand-in (``python -m sitl.cli``) with N PX4-flavoured vehicles on free UDP ports,
+  its world (target on a circle, one obstacle) on Zenoh, ``--hold-until-flying``, and
+  ``--tlog``, which stamps every packet it *handles* with ``time.time()`` (in
+  ``Simulator._on_datagram``, right after its epoll loop read the datagram: the moment the
+  simulated vehicle acts on it, which includes any wait in the stand-in's own busy loop);
+* the bridge (``python -m adapters.cli``), one process for all N vehicles;
+* the daemon: this file run as ``--daemon-child``, which is ``guidance.daemon.GuidanceDaemon``
+  on its own client session, ticking at the scenario's 20 Hz exactly as
+  ``swarm-guidance daemon`` does, plus a record of every tick (its wall time ``t``, which
+  is the setpoints' ``t``; ids; setpoints; ``TickResult.state_age_s``; the age of each
+  UAV's state since the bridge stamped it). Recording starts on SIGUSR1 and is written on
+  SIGTERM; it costs a few array copies per tick.
+
+After every vehicle reports ``flying`` (bring-up time printed), the world's clock starts,
+the bench waits ``--settle`` s, then measures for ``--seconds`` s: CPU of every process
+(user + system from /proc/PID/stat, % of one core), and then offline:
+
+* **Latency**: each arrival in the tlog (stamp, target system, vx, vy as float32) is
+  matched to the tick that produced it: among that vehicle's ticks just before the arrival
+  (the last 10), the one whose setpoint, rotated from the swarm plane to the vehicle's home
+  plane as the bridge does (``adapters.geo.NedRotation``) and rounded to float32, equals
+  the arrival's vx, vy (within 1e-6 m/s: exact up to the float32 rounding). Past 255
+  vehicles system ids repeat, so every vehicle with that system id is a candidate. An
+  arrival that two different ticks (or vehicles) match equally is ambiguous and left out
+  (counted). A (vehicle, tick) pair's latency is its first matching arrival minus the
+  tick's ``t``; later arrivals of the same value are the tick's resends. Pairs with no
+  arrival are counted as not delivered (a newer setpoint replaced it first).
+* **Input age at tick**: ``state_age_s`` (age of each guided UAV's newest state on the
+  daemon's clock at receipt, what the daemon judges staleness by), and the age since the
+  bridge stamped that state (``t`` of the UavState, set when the bridge handled the
+  GLOBAL_POSITION_INT), both against the telemetry period.
+
+Goals for comparison (issue 5, not asserted): at N = 100 latency median <= 2 ms and
+p99 <= 10 ms; input age <= one telemetry period + 2 ms. Not a test: the figures depend on
+the machine and on whatever else runs on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+ROOT = Path(__file__).resolve().parent.parent
+
+SCENARIO = """
+[scenario]
+name = "bench-pipeline-{n}"
+description = "pipeline benchmark: {n} UAVs on a grid track a target on a circle"
+[run]
+duration_s = 600.0
+[swarm]
+count = {n}
+altitude_m = 20.0
+altitude_step_m = 0.0
+placement = {{ kind = "grid", spacing_m = 6.0, origin = [{o}, {o}] }}
+[target]
+kind = "circle"
+center = [0.0, 0.0]
+radius_m = 40.0
+speed_mps = 3.0
+[[obstacles]]
+name = "crossing"
+radius_m = 4.0
+motion = {{ kind = "linear", start = [60.0, 25.0], velocity = [-2.0, 0.0] }}
+[law]
+xi1 = 0.5
+xi2 = 40.0
+rho0 = 4.0
+q_d = 4.0
+r = 2.5
+v_max = 6.0
+rho_min = 0.01
+[rates]
+guidance_hz = 20.0
+telemetry_hz = 10.0
+setpoint_hz = 20.0
+[vehicles]
+port_base = {port_base}
+autopilot = "px4"
+[bridge]
+end_action = "hold"
+connect_timeout_s = 300.0
+position_timeout_s = 300.0
+takeoff_timeout_s = 300.0
+"""
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
+
+
+# ----------------------------------------------------------------------------- the daemon child
+def daemon_child(argv: list[str]) -> int:
+    """``--daemon-child SCENARIO ENDPOINT OUT.npz``: the real daemon, recording its ticks."""
+    import zenoh
+
+    from guidance.daemon import GuidanceDaemon
+    from guidance.scenario import load_scenario
+    from guidance.zenoh_session import build_config
+
+    path, endpoint, out = argv
+    scenario = load_scenario(path)
+    stop = threading.Event()
+    recording = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGUSR1, lambda *_: recording.set())
+    rec: list[tuple] = []
+
+    class RecordingDaemon(GuidanceDaemon):
+        _slot_ids: np.ndarray | None = None
+        _slots: np.ndarray | None = None
+
+        def tick_once(self, now=None, t=None):  # noqa: ANN001, ANN201
+            r = super().tick_once(now, t)
+            if recording.is_set() and r.ids.shape[0]:
+                st = self.inputs.states
+                if self._slot_ids is None or not np.array_equal(self._slot_ids, r.ids):
+                    self._slot_ids = r.ids.copy()
+                    self._slots = np.fromiter((st.slot[i] for i in r.ids.tolist()), dtype=np.int64, count=r.ids.shape[0])
+                bridge_age = r.t - st.t[self._slots]  # tick wall time - the bridge's stamp of the state
+                rec.append((r.t, time.time(), r.ids.astype(np.int32), r.setpoints.copy(), r.state_age_s.astype(np.float32),
+                            bridge_age.astype(np.float32), r.input_age_s.astype(np.float32)))
+            return r
+
+    with zenoh.open(build_config("client", [endpoint], [])) as session:
+        d = RecordingDaemon(scenario, session, metrics_period_s=1.0)
+        d.start()
+        try:
+            d.run(stop)
+        finally:
+            d.close()
+    counts = np.array([len(x[2]) for x in rec], dtype=np.int64)
+    cat = (lambda k, dt: np.concatenate([x[k] for x in rec]).astype(dt)) if rec else (lambda k, dt: np.zeros(0, dt))
+    np.savez(out + ".tmp.npz", t=np.array([x[0] for x in rec]), t_done=np.array([x[1] for x in rec]), counts=counts,
+             ids=cat(2, np.int32), sp=np.concatenate([x[3] for x in rec]) if rec else np.zeros((0, 2)),
+             state_age=cat(4, np.float32), bridge_age=cat(5, np.float32), input_age=cat(6, np.float32),
+             overruns=d.overruns, ticks=d.ticks, missed=d.missed_ticks)
+    os.replace(out + ".tmp.npz", out)
+    return 0
+
+
+# ----------------------------------------------------------------------------- the tlog
+_SPT = struct.Struct("<I11fHBBB")  # SET_POSITION_TARGET_LOCAL_NED payload, 53 bytes
+
+
+def read_setpoints(path: str, t_lo: float, t_hi: float) -> np.ndarray:
+    """(stamp s, target_system, vx, vy) of every SET_POSITION_TARGET_LOCAL_NED logged in [t_lo, t_hi]."""
+    data = Path(path).read_bytes()
+    lo, hi = int(t_lo * 1e6), int(t_hi * 1e6)
+    out = []
+    pos, end = 0, len(data) - 10
+    frm = int.from_bytes
+    while pos < end:
+        stamp = frm(data[pos:pos + 8], "big")
+        p = pos + 8
+        magic = data[p]
+        if magic == 0xFD:
+            plen = data[p + 1]
+            total = 12 + plen + (13 if data[p + 2] & 1 else 0)
+            if data[p + 7] == 84 and data[p + 8] == 0 and data[p + 9] == 0 and lo <= stamp <= hi:
+                payload = data[p + 10:p + 10 + plen].ljust(53, b"\0")
+                f = _SPT.unpack(payload)
+                out.append((stamp * 1e-6, f[13], f[4], f[5]))
+        elif magic == 0xFE:
+            plen = data[p + 1]
+            total = 8 + plen
+        else:
+            raise ValueError(f"{path}: no MAVLink packet at offset {p}")
+        pos = p + total
+    return np.array(out, dtype=np.float64).reshape(-1, 4)
+
+
+# ----------------------------------------------------------------------------- matching
+def match(rec: dict, arrivals: np.ndarray, rot: np.ndarray, sysids: np.ndarray, id_base: int,
+          t_lo: float, t_hi: float, window: int = 10, tol: float = 1e-6) -> dict:
+    """Match each arrival to the tick that produced it; latencies of first arrivals per (vehicle, tick)."""
+    counts = rec["counts"]
+    tick_of = np.repeat(np.arange(counts.shape[0]), counts)
+    t_flat = rec["t"][tick_of]
+    ids = rec["ids"].astype(np.int64)
+    idx = ids - id_base
+    sp = rec["sp"]
+    # expected vehicle-frame velocity, rounded as MAVLink carries it
+    m = rot[idx]  # (F, 2, 2)
+    exp = np.einsum("fij,fj->fi", m, sp).astype(np.float32).astype(np.float64)
+    order = np.lexsort((t_flat, idx))
+    idx_s, t_s, exp_s, tick_s = idx[order], t_flat[order], exp[order], tick_of[order]
+    n_veh = rot.shape[0]
+    starts = np.searchsorted(idx_s, np.arange(n_veh + 1))
+    a_t, a_sys, a_v = arrivals[:, 0], arrivals[:, 1].astype(np.int64), arrivals[:, 2:4]
+    tol_v = tol + 1e-6 * np.abs(a_v).max(axis=1)
+    n_match = np.zeros(a_t.shape[0], dtype=np.int64)  # (vehicle, tick) candidates that match each arrival
+    best_row = np.full(a_t.shape[0], -1, dtype=np.int64)
+    for v in range(n_veh):
+        s0, s1 = starts[v], starts[v + 1]
+        if s1 == s0:
+            continue
+        sel = np.nonzero(a_sys == sysids[v])[0]
+        if sel.shape[0] == 0:
+            continue
+        j = np.searchsorted(t_s[s0:s1], a_t[sel], side="right")  # this vehicle's ticks at or before the arrival
+        cand = j[:, None] - 1 - np.arange(window)[None, :]  # the latest first
+        ok = cand >= 0
+        cand_c = np.clip(cand, 0, None)
+        err = np.abs(exp_s[s0:s1][cand_c] - a_v[sel][:, None, :]).max(axis=2)
+        hit = ok & (err <= tol_v[sel][:, None])
+        n_match[sel] += hit.sum(axis=1)
+        k = np.argmax(hit, axis=1)
+        has = hit.any(axis=1)
+        best_row[sel[has]] = s0 + cand_c[np.nonzero(has)[0], k[has]]
+    matched = n_match >= 1
+    ambiguous = n_match > 1  # the same value in two ticks (or two vehicles): which one sent it is unknown
+    good = n_match == 1
+    rows = best_row[good]
+    at = a_t[good]
+    # first arrival per (vehicle, tick) row
+    o = np.lexsort((at, rows))
+    rows_o, at_o = rows[o], at[o]
+    first = np.ones(rows_o.shape[0], dtype=bool)
+    first[1:] = rows_o[1:] != rows_o[:-1]
+    lat = at_o[first] - t_s[rows_o[first]]
+    done_s = rec["t_done"][tick_of][order]
+    lat_done = at_o[first] - done_s[rows_o[first]]
+    in_win = (t_s[rows_o[first]] >= t_lo) & (t_s[rows_o[first]] <= t_hi)
+    ticks_in_win = int(((t_s >= t_lo) & (t_s <= t_hi)).sum())
+    delivered_rows = set(rows_o[first][in_win].tolist())
+    return {
+        "latency_s": lat[in_win],
+        "latency_after_publish_s": lat_done[in_win],
+        "pairs_in_window": ticks_in_win,
+        "delivered": len(delivered_rows),
+        "arrivals": int(a_t.shape[0]),
+        "matched_first": int(first.sum()),
+        "resends": int((~first).sum()),
+        "ambiguous_arrivals": int(ambiguous.sum()),
+        "unmatched_arrivals": int((~matched).sum()),
+        "arrivals_in_window": int(((a_t >= t_lo) & (a_t <= t_hi)).sum()),
+        "unmatched_in_window": int((~matched & (a_t >= t_lo) & (a_t <= t_hi)).sum()),
+    }
+
+
+# ----------------------------------------------------------------------------- one run
+class Proc:
+    """A child with its output in a file; stopped by its own PID only."""
+
+    def __init__(self, name: str, cmd: list[str], log: Path, env: dict | None = None) -> None:
+        self.name, self.cmd, self.log = name, cmd, log
+        self._f = open(log, "wb")
+        self.p = subprocess.Popen(cmd, stdout=self._f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
+                                  env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
+        self.pid = self.p.pid
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def text(self) -> str:
+        self._f.flush()
+        return self.log.read_text(errors="replace")
+
+    def wait_for(self, text: str, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if text in self.text():
+                return True
+            if not self.alive():
+                return False
+            time.sleep(0.05)
+        return False
+
+    def stop(self, timeout: float = 10.0, sig: int = signal.SIGTERM) -> int | None:
+        if self.p.poll() is None:
+            os.kill(self.pid, sig)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.kill(self.pid, signal.SIGKILL)
+                self.p.wait(5)
+        self._f.close()
+        return self.p.returncode
+
+
+def pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path) -> dict:
+    import zenoh
+
+    from adapters.geo import NedRotation
+    from guidance import wire
+    from guidance.frames import GeoOrigin, swarm_to_geodetic
+    from guidance.scenario import load_scenario
+    from guidance.zenoh_session import build_config, free_tcp_port
+    from sitl.testing import free_udp_base
+
+    py = sys.executable
+    port_base = free_udp_base(n)
+    side = int(np.ceil(np.sqrt(n)))
+    path = work / f"bench-pipeline-{n}.toml"
+    path.write_text(SCENARIO.format(n=n, port_base=port_base, o=-3.0 * (side - 1)))
+    sc = load_scenario(path)
+    ids = sc.uav_ids()
+    id_base = sc.swarm.id_base
+    keys = wire.Keys(sc.prefix)
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    tlog = str(work / f"sitl-{n}.tlog")
+    rec_path = str(work / f"daemon-{n}.npz")
+    procs: list[Proc] = []
+    phases: dict[int, str] = {}
+    metrics: dict[str, dict] = {}
+    result: dict = {"n": n}
+
+    def on_status(s) -> None:  # noqa: ANN001
+        st = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
+        phases[st.id] = st.phase
+
+    def on_metrics(s) -> None:  # noqa: ANN001
+        m = wire.decode(s.payload.to_bytes(), wire.Metrics)
+        metrics[m.part] = m.values
+
+    session = None
+    subs = []
+    try:
+        router = Proc("router", [py, "-m", "guidance.cli", "router", "--listen", ep], work / f"router-{n}.log")
+        procs.append(router)
+        if not router.wait_for("router listening", 20):
+            raise RuntimeError("router did not start:\n" + router.text()[-2000:])
+        session = zenoh.open(build_config("client", [ep], []))
+        subs = [session.declare_subscriber(keys.status("*"), on_status),
+                session.declare_subscriber(keys.metrics("*", "*"), on_metrics)]
+        zargs = ["--mode", "client", "--connect", ep]
+        sitl = Proc("sitl", [py, "-m", "sitl.cli", str(path), "--port-base", str(port_base), "--tlog", tlog,
+                             "--hold-until-flying", "--summary-every", "5"] + zargs, work / f"sitl-{n}.log")
+        procs.append(sitl)
+        if not sitl.wait_for("sitl: ready", 120):
+            raise RuntimeError("stand-in did not start:\n" + sitl.text()[-2000:])
+        daemon = Proc("daemon", [py, str(Path(__file__).resolve()), "--daemon-child", str(path), ep, rec_path],
+                      work / f"daemon-{n}.log")
+        procs.append(daemon)
+        t_bridge = time.monotonic()
+        bridge = Proc("bridge", [py, "-m", "adapters.cli", str(path)] + zargs, work / f"bridge-{n}.log")
+        procs.append(bridge)
+        end = t_bridge + bringup_timeout
+        last_print = 0.0
+        while time.monotonic() < end:
+            flying = sum(1 for u in ids if phases.get(u) == "flying")
+            if flying == n:
+                break
+            for p in procs:
+                if not p.alive():
+                    raise RuntimeError(f"{p.name} exited:\n" + p.text()[-3000:])
+            if time.monotonic() - last_print > 10:
+                last_print = time.monotonic()
+                counts: dict[str, int] = {}
+                for u in ids:
+                    counts[phases.get(u, "?")] = counts.get(phases.get(u, "?"), 0) + 1
+                print(f"  N={n}: {time.monotonic() - t_bridge:5.1f} s after the bridge started: {counts}", flush=True)
+            time.sleep(0.1)
+        else:
+            raise RuntimeError(f"N={n}: not all flying after {bringup_timeout} s: "
+                               f"{sum(1 for u in ids if phases.get(u) == 'flying')} of {n}")
+        result["bringup_s"] = round(time.monotonic() - t_bridge, 1)
+        print(f"  N={n}: all {n} flying {result['bringup_s']} s after the bridge started", flush=True)
+        time.sleep(settle)
+        os.kill(daemon.pid, signal.SIGUSR1)  # the daemon starts recording its ticks
+        time.sleep(0.5)
+        cpu0 = {p.name: cpu_seconds(p.pid) for p in procs}
+        me0 = time.process_time()
+        w0, m0 = time.time(), time.monotonic()
+        time.sleep(seconds)
+        w1, m1 = time.time(), time.monotonic()
+        cpu1 = {p.name: cpu_seconds(p.pid) for p in procs}
+        me1 = time.process_time()
+        dt = m1 - m0
+        result["cpu_pct"] = {k: round(100 * (cpu1[k] - cpu0[k]) / dt, 1) for k in cpu0}
+        result["cpu_pct"]["bench"] = round(100 * (me1 - me0) / dt, 1)
+        result["not_flying_at_end"] = sum(1 for u in ids if phases.get(u) != "flying")
+        result["bridge_metrics"] = {k: metrics.get("bridge", {}).get(k) for k in (
+            "cpu_pct", "setpoint_hz_per_vehicle", "overruns", "tick_ms_max", "setpoints_forwarded", "setpoints_resent")}
+        result["daemon_metrics"] = {k: metrics.get("guidance", {}).get(k) for k in (
+            "tick_p50_s", "tick_p99_s", "overruns", "missed_ticks", "uavs_live", "uavs_stale")}
+        daemon.stop(30)
+        if not Path(rec_path).exists():
+            raise RuntimeError("the daemon wrote no record:\n" + daemon.text()[-3000:])
+        bridge.stop(60)
+        sitl_summary = [ln for ln in sitl.text().splitlines() if ln.startswith("sitl: ")]
+        sitl.stop(30)
+        result["sitl_summary"] = sitl_summary[-1] if sitl_summary else ""
+    finally:
+        for s in subs:
+            s.undeclare()
+        if session is not None:
+            session.close()
+        for p in reversed(procs):
+            p.stop(10)
+
+    # --- offline analysis
+    rec = dict(np.load(rec_path))
+    arrivals = read_setpoints(tlog, w0 - 1.0, w1 + 1.0)
+    origin = GeoOrigin.from_scenario(sc)
+    homes = sc.initial_positions()
+    geo = np.asarray(swarm_to_geodetic(homes[:, 0], homes[:, 1], np.zeros(n), origin)).reshape(n, 3)
+    lat, lon = geo[:, 0], geo[:, 1]
+    rot = np.empty((n, 2, 2))
+    for i in range(n):
+        r = NedRotation(origin, float(lat[i]), float(lon[i]))
+        rot[i] = r.m[0:2, 0:2]
+    sysids = np.array([(sc.vehicles.sysid_base - 1 + i) % 255 + 1 for i in range(n)])  # as sitl.sim.sysid_for
+    mres = match(rec, arrivals, rot, sysids, id_base, w0, w1 - 0.3)
+    lat_ms = mres.pop("latency_s") * 1e3
+    lat_done_ms = mres.pop("latency_after_publish_s") * 1e3
+    win = (rec["t"] >= w0) & (rec["t"] <= w1)
+    in_flat = np.repeat(win, rec["counts"])
+    sa = rec["state_age"][in_flat].astype(np.float64) * 1e3
+    ba = rec["bridge_age"][in_flat].astype(np.float64) * 1e3
+    in_win_arr = (arrivals[:, 0] >= w0) & (arrivals[:, 0] <= w1)
+    result.update({
+        "latency_ms": {"median": pct(lat_ms, 50), "p99": pct(lat_ms, 99), "max": float(lat_ms.max()) if lat_ms.size else None,
+                       "samples": int(lat_ms.size)},
+        "latency_after_tick_end_ms": {"median": pct(lat_done_ms, 50), "p99": pct(lat_done_ms, 99)},
+        "daemon_tick_ms": {"median": pct((rec["t_done"] - rec["t"])[win] * 1e3, 50),
+                           "p99": pct((rec["t_done"] - rec["t"])[win] * 1e3, 99)},
+        "match": mres,
+        "delivered_pct": round(100.0 * mres["delivered"] / max(mres["pairs_in_window"], 1), 2),
+        "state_age_ms": {"median": pct(sa, 50), "p99": pct(sa, 99), "max": float(sa.max()) if sa.size else None},
+        "bridge_age_ms": {"median": pct(ba, 50), "p99": pct(ba, 99), "max": float(ba.max()) if ba.size else None},
+        "telemetry_period_ms": 1000.0 / sc.rates.telemetry_hz,
+        "setpoint_hz_at_vehicle": round(float(in_win_arr.sum()) / (w1 - w0) / n, 2),
+        "daemon_ticks_in_window": int(win.sum()),
+        "daemon_overruns_total": int(rec["overruns"]),
+        "window_s": round(w1 - w0, 2),
+    })
+    return result
+
+
+def table(results: list[dict]) -> str:
+    head = ("N", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
+            "since bridge med/p99 ms", "telem period ms", "sp Hz at vehicle",
+            "CPU % router/sitl/bridge/daemon")
+    rows = [head]
+    for r in results:
+        c = r["cpu_pct"]
+        rows.append((str(r["n"]), f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
+                     f"{r['latency_after_tick_end_ms']['median']:.2f} / {r['latency_after_tick_end_ms']['p99']:.2f}",
+                     f"{r['daemon_tick_ms']['median']:.2f} / {r['daemon_tick_ms']['p99']:.2f}",
+                     f"{r['delivered_pct']:.1f}", f"{r['state_age_ms']['median']:.1f} / {r['state_age_ms']['p99']:.1f}",
+                     f"{r['bridge_age_ms']['median']:.1f} / {r['bridge_age_ms']['p99']:.1f}",
+                     f"{r['telemetry_period_ms']:.0f}", f"{r['setpoint_hz_at_vehicle']:.1f}",
+                     f"{c['router']:.0f} / {c['sitl']:.0f} / {c['bridge']:.0f} / {c['daemon']:.0f}"))
+    w = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    lines = [" | ".join(x.ljust(w[i]) for i, x in enumerate(row)) for row in rows]
+    lines.insert(1, "-+-".join("-" * x for x in w))
+    return "\n".join(lines)
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--daemon-child":
+        return daemon_child(sys.argv[2:])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[10, 100, 1000], help="swarm sizes (default 10 100 1000)")
+    ap.add_argument("--seconds", type=float, default=5.0, help="measured steady state per N (default 5 s)")
+    ap.add_argument("--settle", type=float, default=2.0, help="wait after all flying before measuring (default 2 s)")
+    ap.add_argument("--bringup-timeout", type=float, default=300.0, help="give up if not all flying by then (s)")
+    ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
+    results = []
+    try:
+        for n in args.n:
+            print(f"N={n}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
+            r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work)
+            results.append(r)
+            print(json.dumps(r, indent=None, default=float), flush=True)
+            for f in work.glob(f"*-{n}.tlog"):
+                if not args.keep:
+                    f.unlink()
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+        else:
+            print(f"kept {work}")
+    print()
+    print(table(results))
+    print("goals (issue 5, not asserted): N=100 latency median <= 2 ms, p99 <= 10 ms; "
+          "input age <= telemetry period + 2 ms")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
