@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import selectors
+import select
 import signal
 import socket
 import struct
@@ -36,7 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sitl.mavcodec import frame, msg_type, parse  # noqa: E402
+from sitl.mavcodec import _crc16, frame, msg_type  # noqa: E402
 from sitl.testing import free_udp_base  # noqa: E402
 
 SCENARIO = """
@@ -68,24 +68,29 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
         path = Path(tmp) / "bench.toml"
         path.write_text(SCENARIO.format(n=n))
         socks = []
-        sel = selectors.DefaultSelector()
         for i in range(n):
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
             s.bind(("127.0.0.1", base + i))
             s.setblocking(False)
-            sel.register(s, selectors.EVENT_READ, i)
             socks.append(s)
         cmd = [sys.executable, "-m", "sitl.cli", str(path), "--port-base", str(base), "--no-world", "-q",
                "--summary-every", "3600"]
         out = open(Path(tmp) / "sitl.out", "w")  # a file, not a pipe: nobody reads it while we measure
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
         ncpu = os.cpu_count() or 1
-        if pin and ncpu >= 2:
+        pinned = pin and ncpu >= 2
+        if pinned:
             os.sched_setaffinity(proc.pid, {0})
             os.sched_setaffinity(0, {1})
+        ep = select.epoll()
         try:
-            return _measure(n, proc, socks, sel, seconds, warmup)
+            for i, s in enumerate(socks):
+                ep.register(s.fileno(), select.EPOLLIN)
+            r = _measure(n, proc, socks, ep, seconds, warmup)
+            r["pinned"] = pinned
+            r["sitl_out"] = (Path(tmp) / "sitl.out").read_text()[-2000:]
+            return r
         finally:
             if proc.poll() is None:
                 os.kill(proc.pid, signal.SIGTERM)
@@ -94,15 +99,24 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
                 except subprocess.TimeoutExpired:
                     os.kill(proc.pid, signal.SIGKILL)
                     proc.wait(5)
-            sel.close()
+            out.close()
+            ep.close()
             for s in socks:
                 s.close()
-            if pin:
-                os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+            if pinned:
+                os.sched_setaffinity(0, set(range(ncpu)))
 
 
-def _measure(n, proc, socks, sel, seconds, warmup) -> dict:
-    addr = [None] * n
+def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
+    """The client loop. Lean on purpose, so that the stand-in, not the client, is what is measured.
+
+    Every datagram is read and every packet in it counted. A GLOBAL_POSITION_INT is
+    CRC-checked and its time_boot_ms read; other packets are counted by their header only.
+    One clock reading per ready socket stamps what it held.
+    """
+    fd_index = {s.fileno(): i for i, s in enumerate(socks)}
+    recv = [s.recv for s in socks]
+    send = [None] * n  # the socket's send, once connected to the vehicle's port (learned from its first packet)
     seq = [0] * n
     last_gpi = [None] * n  # (wall, time_boot_ms)
     first_gpi = [None] * n
@@ -110,66 +124,97 @@ def _measure(n, proc, socks, sel, seconds, warmup) -> dict:
     gaps = 0
     gpi_count = 0
     rx = 0
+    bad = 0
+    late_s = 2 * GPI_PERIOD
     unpack_boot = struct.Struct("<I").unpack_from
-    t_start = time.monotonic()
+    crc_extra_gpi = msg_type(GPI).extra_byte
+    sp_pack = SPT.layout.pack
+    monotonic = time.monotonic
+    t_start = monotonic()
     t_measure = t_start + warmup
     t_end = t_measure + seconds
     next_sp = t_start
     measuring = False
     cpu0 = None
+    poll = ep.poll
     while True:
-        now = time.monotonic()
+        now = monotonic()
         if now >= t_end:
             break
         if proc.poll() is not None:
             raise RuntimeError(f"stand-in exited with {proc.returncode}")
         if not measuring and now >= t_measure:
             measuring = True
-            cpu0 = (_cpu_s(proc.pid), now)
+            cpu0 = (_cpu_s(proc.pid), now, os.times())
             first_gpi = [None] * n
             gaps = gaps_late = gpi_count = rx = 0
-        for key, _ in sel.select(max(0.0, min(next_sp, t_end) - now)):
-            i = key.data
-            s = key.fileobj
-            for _ in range(64):
+        for fd, _ in poll(max(0.0, min(next_sp, t_end) - now), 4096):
+            i = fd_index[fd]
+            if send[i] is None:  # the vehicle's first packet: learn its port, then talk to it alone
+                sk = socks[i]
                 try:
-                    data, a = s.recvfrom(2048)
+                    _, a = sk.recvfrom(2048, socket.MSG_PEEK)
+                except BlockingIOError:
+                    continue
+                sk.connect(a)
+                send[i] = sk.send
+            rcv = recv[i]
+            wall = monotonic()
+            for _ in range(1):  # one datagram per event: epoll is level-triggered and reports the rest
+                try:
+                    data = rcv(2048)
                 except BlockingIOError:
                     break
-                addr[i] = a
-                for pkt in parse(data):
+                except OSError:
+                    continue
+                off, size = 0, len(data)
+                while off + 12 <= size:  # the packets in the datagram (the stand-in bundles a tick's)
+                    if data[off] != 0xFD:
+                        bad += 1
+                        break
+                    plen = data[off + 1]
+                    end = off + 12 + plen
                     rx += 1
-                    if pkt.msgid == GPI:
-                        wall = time.monotonic()
-                        boot = unpack_boot(pkt.payload)[0]
-                        if measuring:
-                            gpi_count += 1
-                            if first_gpi[i] is None:
-                                first_gpi[i] = (wall, boot)
-                            elif last_gpi[i] is not None:
-                                gaps += 1
-                                if wall - last_gpi[i][0] > 2 * GPI_PERIOD:
-                                    gaps_late += 1
-                        last_gpi[i] = (wall, boot)
-        now = time.monotonic()
+                    if data[off + 7] == GPI and not data[off + 8] and not data[off + 9]:
+                        if _crc16(crc_extra_gpi, _crc16(data[off + 1:end - 2])) != (data[end - 2] | (data[end - 1] << 8)):
+                            bad += 1
+                        else:
+                            boot = unpack_boot(data, off + 10)[0]
+                            if measuring:
+                                gpi_count += 1
+                                if first_gpi[i] is None:
+                                    first_gpi[i] = (wall, boot)
+                                else:
+                                    gaps += 1
+                                    if wall - last_gpi[i][0] > late_s:
+                                        gaps_late += 1
+                            last_gpi[i] = (wall, boot)
+                    off = end + (13 if data[off + 2] & 1 else 0)
+        now = monotonic()
         if now >= next_sp:  # 20 Hz velocity setpoints to every vehicle that has been heard
             next_sp += 0.05
             if next_sp < now:
                 next_sp = now + 0.05
             boot_ms = int((now - t_start) * 1000) & 0xFFFFFFFF
             for i in range(n):
-                if addr[i] is None:
+                snd = send[i]
+                if snd is None:
                     continue
-                payload = SPT.layout.pack(boot_ms, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                                          3527, (i % 255) + 1, 1, 1)
-                socks[i].sendto(frame(SPT, payload, seq[i], 255, 190), addr[i])
+                payload = sp_pack(boot_ms, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                  3527, (i % 255) + 1, 1, 1)
+                try:
+                    snd(frame(SPT, payload, seq[i], 255, 190))
+                except OSError:
+                    pass
                 seq[i] = (seq[i] + 1) & 0xFF
-    cpu1 = (_cpu_s(proc.pid), time.monotonic())
+    t1 = os.times()
+    cpu1 = (_cpu_s(proc.pid), monotonic())
     wall = cpu1[1] - cpu0[1]
     rtfs = [(last_gpi[i][1] - first_gpi[i][1]) / 1000.0 / (last_gpi[i][0] - first_gpi[i][0])
             for i in range(n) if first_gpi[i] is not None and last_gpi[i][0] > first_gpi[i][0] + 1.0]
     expected = n * wall / GPI_PERIOD
     cpu = (cpu1[0] - cpu0[0]) / wall
+    t0 = cpu0[2]
     return {
         "n": n,
         "rtf": min(rtfs) if rtfs else 0.0,
@@ -178,7 +223,9 @@ def _measure(n, proc, socks, sel, seconds, warmup) -> dict:
         "received": gpi_count / expected if expected else 0.0,
         "cpu": cpu,
         "cpu_per_vehicle_us": cpu / n * 1e6,
+        "client_cpu": (t1.user + t1.system - t0.user - t0.system) / wall,
         "rx_per_s": rx / wall,
+        "bad_crc": bad,
     }
 
 
@@ -187,19 +234,26 @@ def main() -> int:
     ap.add_argument("--counts", default="100,250,500,1000,1500,2000")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup", type=float, default=3.0)
-    ap.add_argument("--pin", action="store_true", help="pin the stand-in to core 0 and the client to core 1")
+    ap.add_argument("--no-pin", dest="pin", action="store_false",
+                    help="do not pin the stand-in to core 0 and the client to core 1 (pinned by default)")
     args = ap.parse_args()
+    load = os.getloadavg()
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cores, "
+          f"{'stand-in pinned to core 0, client to core 1' if args.pin else 'not pinned'}")
     print(f"{'vehicles':>8} {'RTF min':>8} {'RTF mean':>8} {'late':>7} {'received':>8} {'CPU':>6} "
-          f"{'us CPU/veh/s':>12} {'client rx/s':>11}  verdict")
+          f"{'us CPU/veh/s':>12} {'client CPU':>10} {'client rx/s':>11}  verdict")
     best = 0
     for n in [int(x) for x in args.counts.split(",")]:
         r = run_count(n, args.seconds, args.warmup, args.pin)
         ok = r["rtf"] >= 0.99 and r["late"] <= 0.001 and r["received"] >= 0.995
         best = n if ok else best
         print(f"{n:>8} {r['rtf']:>8.4f} {r['rtf_mean']:>8.4f} {r['late'] * 100:>6.2f}% {r['received'] * 100:>7.1f}% "
-              f"{r['cpu'] * 100:>5.0f}% {r['cpu_per_vehicle_us']:>12.0f} {r['rx_per_s']:>11.0f}  "
-              f"{'ok' if ok else 'FAIL'}", flush=True)
-    print(f"largest real-time count: {best}")
+              f"{r['cpu'] * 100:>5.0f}% {r['cpu_per_vehicle_us']:>12.0f} {r['client_cpu'] * 100:>9.0f}% "
+              f"{r['rx_per_s']:>11.0f}  {'ok' if ok else 'FAIL'}", flush=True)
+        if r["bad_crc"]:
+            print(f"         {r['bad_crc']} GLOBAL_POSITION_INT packets failed the CRC check")
+    load = os.getloadavg()
+    print(f"largest real-time count: {best} (load average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f})")
     return 0
 
 

@@ -33,7 +33,9 @@ __all__ = ["MsgType", "msg_type", "Signer", "frame", "Packet", "parse", "verify_
 
 _crc16 = fastcrc.crc16.mcrf4xx
 _HDR2 = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sysid compid msgid_lo16 msgid_hi8
+_HDR2_TAIL = struct.Struct("<BBBBBBHB")  # the header after the start byte
 _CRC = struct.Struct("<H")
+_CRC_BYTES = tuple(_CRC.pack(c) for c in range(65536))  # a CRC as its two wire bytes, by value
 _SIGNING_EPOCH = 1420070400.0  # 2015-01-01T00:00:00Z
 MAVLINK_IFLAG_SIGNED = 0x01
 
@@ -130,11 +132,9 @@ class Signer:
 def frame(mt: MsgType, payload: bytes, seq: int, sysid: int, compid: int, signer: Signer | None = None) -> bytes:
     """A whole MAVLink 2 packet."""
     msgid = mt.id
-    hdr = _HDR2.pack(0xFD, len(payload), MAVLINK_IFLAG_SIGNED if signer else 0, 0, seq & 0xFF, sysid, compid,
-                     msgid & 0xFFFF, msgid >> 16)
-    body = hdr + payload
-    crc = _crc16(mt.extra_byte, _crc16(body[1:]))
-    packet = body + _CRC.pack(crc)
+    body = _HDR2_TAIL.pack(len(payload), MAVLINK_IFLAG_SIGNED if signer else 0, 0, seq & 0xFF, sysid, compid,
+                           msgid & 0xFFFF, msgid >> 16) + payload
+    packet = b"\xfd" + body + _CRC_BYTES[_crc16(mt.extra_byte, _crc16(body))]
     if signer is not None:
         packet += signer.signature(packet)
     return packet

@@ -43,7 +43,7 @@ from sitl import autopilot as ap
 from sitl.autopilot import MAV_RESULT, Mode
 from sitl.fleet import PARAM_KEYS, SP_NONE, SP_POS, SP_POSVEL, SP_VEL, Fleet
 from sitl.geodesy import AnchoredGeodesy
-from sitl.mavcodec import Signer, frame, msg_type, parse, verify_signature
+from sitl.mavcodec import _CRC_BYTES, Signer, _crc16, frame, msg_type, parse, verify_signature
 
 __all__ = ["SitlConfig", "Simulator", "STREAMS", "sysid_for"]
 
@@ -80,6 +80,7 @@ for _mid, _fields in ((33, ("time_boot_ms", "lat", "lon", "alt", "relative_alt",
                       (0, ("custom_mode", "type", "autopilot", "base_mode", "system_status", "mavlink_version"))):
     assert MT[_mid].fields == _fields, (_mid, MT[_mid].fields)  # the hot paths below pack in this order
 MT_SPT = msg_type(84)
+_SPT_EXTRA = MT_SPT.extra_byte
 assert MT_SPT.fields[:16] == ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate",
                               "type_mask", "target_system", "target_component", "coordinate_frame")
 MT_CMD_LONG = msg_type(76)
@@ -101,6 +102,11 @@ ACCEPTED_MASKS = {  # (frame, mask & 0x3FF) -> setpoint kind; everything else is
     (1, 0x1C0): SP_POSVEL,  # LOCAL_NED position + velocity
     (8, 0x1C7): SP_VEL,  # BODY_NED velocity
 }
+
+
+_HDR = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after the start byte: len incompat compat seq sysid compid msgid
+MAX_DATAGRAM = 1400  # bytes of packets bundled into one UDP datagram (below an Ethernet MTU)
+_EXT_PAYLOAD = {ls: MT[245].pack_kw(vtol_state=0, landed_state=ls) for ls in range(5)}
 
 
 def sysid_for(sysid_base: int, i: int) -> int:
@@ -266,6 +272,7 @@ class Simulator:
         self.fleet.prime()
         self.geo = AnchoredGeodesy(cfg.origin, home)
         self._sys_payload: dict[bool, bytes] = {}
+        self._hb_payload: dict[tuple, bytes] = {}
         self._home_payload: dict[int, bytes] = {}
         # Streams: interval (sim s, inf = off) and next due time per vehicle and stream.
         default = np.array([1.0 / cfg.rates_hz.get(name, 0) if cfg.rates_hz.get(name, 0) > 0 else np.inf
@@ -273,9 +280,19 @@ class Simulator:
         self.default_interval = default
         self.interval = np.tile(default, (n, 1))
         rng = np.random.default_rng(cfg.seed)
-        self.next_due = np.where(np.isfinite(self.interval), rng.uniform(0, 1, (n, len(STREAMS))) *
-                                 np.where(np.isfinite(self.interval), self.interval, 0), np.inf)
-        self.next_due[:, S_HB] = 0.0  # a heartbeat at once, so clients discover every vehicle immediately
+        # Phases: spread over each stream's period across the fleet, but on a per-vehicle grid of
+        # the fastest stream's period, so that one vehicle's streams fall due in the same tick and
+        # go out in one datagram (as PX4 bundles what one mavlink iteration sends).
+        finite = np.isfinite(default)
+        base_iv = default[finite].min() if finite.any() else 1.0
+        grid = rng.uniform(0, base_iv, (n, 1))
+        steps = np.floor(rng.uniform(0, 1, (n, len(STREAMS))) * np.where(finite, default / base_iv, 0.0))
+        self.next_due = np.where(finite, grid + steps * base_iv, np.inf)
+        # A heartbeat at once, so clients discover every vehicle immediately (then on its grid phase).
+        if finite[S_HB]:
+            self.next_due[:, S_HB] -= default[S_HB]
+        else:
+            self.next_due[:, S_HB] = 0.0
         self.boot_time = np.zeros(n)  # sim time of each vehicle's (re)boot
         self.gps_lost_until = np.zeros(n)
         self.silent_until = np.zeros(n)
@@ -305,6 +322,15 @@ class Simulator:
         self.signers: list[list[Signer | None]] = [[None] * n, [None] * n]
         self._stop = False
         self._plain = False
+        self._fast_rx = False
+        # Outgoing datagrams being filled this loop iteration: per link, per vehicle; sent by
+        # _flush_out() at the end of the tick and after each batch of received packets.
+        self._obuf: list[list[bytearray]] = [[bytearray() for _ in range(n)], [bytearray() for _ in range(n)]]
+        self._odirty: list[int] = []  # link * n + i of each non-empty buffer, in order
+        self._ocount = [[0] * n, [0] * n]  # packets in each buffer
+        # Accepted setpoints since the last tick, applied to the fleet's arrays in one step
+        # (_apply_setpoints) before anything else reads them: i -> (kind, body, vel, pos, yaw, yaw_rate).
+        self._sp_pending: dict[int, tuple] = {}
         self._wall0 = 0.0
         self._handlers: dict[int, Callable] = {
             84: self._on_setpoint, 76: self._on_command_long, 75: self._on_command_int, 11: self._on_set_mode,
@@ -351,6 +377,7 @@ class Simulator:
         for fd in self._fds:
             self.sel.register(fd, select.EPOLLIN)
         self._plain = not (cfg.gcs_port or cfg.signing_key or cfg.tlog or cfg.loss_up or cfg.latency_s or cfg.jitter_s)
+        self._fast_rx = not (cfg.signing_key or cfg.tlog or cfg.loss_down or cfg.latency_s or cfg.jitter_s)
 
     def _udp(self, host: str) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -400,15 +427,19 @@ class Simulator:
             if self._delayed:
                 timeout = min(timeout, self._delayed[0][0] - now)
             fds = self._fds
+            on_readable = self._on_readable
             for fd, _ in sel.poll(max(timeout, 0.0)):
                 sock, data = fds[fd]
-                self._on_readable(sock, data)
+                on_readable(sock, data)
             if self._delayed:
                 self._flush_delayed(time.monotonic())
+            if self._odirty:
+                self._flush_out()  # replies to what came in
             now = time.monotonic()
             if now >= next_tick:
                 dt = min((now - last) * self.cfg.speed_up, max_dt)
                 last = now
+                self._apply_setpoints()  # at the sim time they arrived
                 self.sim_now += dt
                 self._tick(dt)
                 self.stats["ticks"] += 1
@@ -421,6 +452,7 @@ class Simulator:
 
     def _tick(self, dt: float) -> None:
         now = self.sim_now
+        self._apply_setpoints()
         self._run_faults(now)
         events = self.fleet.step(now, dt)
         for kind, idx in events.items():
@@ -433,6 +465,7 @@ class Simulator:
                     log.info("uav %d: %s", self.cfg.uav_ids[i], text)
                     self._statustext(i, 4, text)
         self._send_due(now)
+        self._flush_out()
 
     # ------------------------------------------------------------------ faults
     def _run_faults(self, now: float) -> None:
@@ -464,6 +497,7 @@ class Simulator:
         home and the local origin stay as they were. Parameters persist; message intervals
         set by clients are forgotten, as on a real autopilot.
         """
+        self._apply_setpoints()
         f = self.fleet
         now = self.sim_now
         idx = np.asarray(idx, dtype=np.int64)
@@ -490,6 +524,9 @@ class Simulator:
             self.seq[1][i] = 0
 
     # ------------------------------------------------------------------ sending
+    # Everything a vehicle sends on a link within one loop iteration (a tick's telemetry, the
+    # replies to a batch of received packets) goes out as one datagram of whole MAVLink
+    # packets, as PX4 does over UDP. _queue() adds a framed packet; _flush_out() sends.
     def _emit(self, i: int, mt, payload: bytes, link: int = -1) -> None:
         """Send one message from vehicle i on its links (or one link), through the link faults."""
         if self.silent_l[i]:
@@ -498,11 +535,7 @@ class Simulator:
             seqs = self.seq[0]
             s = seqs[i]
             seqs[i] = (s + 1) & 0xFF
-            try:
-                self.api_sock[i].sendto(frame(mt, payload, s, self.sysids[i], 1), self.api_dest[i])
-                self.stats["tx"] += 1
-            except OSError:
-                self.stats["send_errors"] += 1
+            self._queue(0, i, frame(mt, payload, s, self.sysids[i], 1))
             return
         sysid = self.sysids[i]
         cfg = self.cfg
@@ -518,18 +551,95 @@ class Simulator:
             if cfg.loss_up and self.rng.random() < cfg.loss_up:
                 self.stats["tx_dropped"] += 1
                 continue
-            dest = self.api_dest[i] if ln == 0 else self.gcs_dest
-            if cfg.latency_s or cfg.jitter_s:
-                self._delay(("tx", sock, pkt, dest), sock)
-                continue
-            self._sendto(sock, pkt, dest)
+            self._queue(ln, i, pkt)
 
-    def _sendto(self, sock: socket.socket, pkt: bytes, dest) -> None:
+    def _emit_many(self, mt, ii: list[int], payloads) -> None:
+        """One message of type mt from each vehicle ii[k] with payload payloads[k], on every link."""
+        if not self._plain:
+            emit = self._emit
+            for i, pl in zip(ii, payloads):
+                emit(i, mt, pl)
+            return
+        hdr = _HDR.pack
+        plen, lo, hi, extra = mt.layout.size, mt.id & 0xFFFF, mt.id >> 16, mt.extra_byte
+        limit = MAX_DATAGRAM - 12 - plen
+        silent, seqs, sysids = self.silent_l, self.seq[0], self.sysids
+        bufs, counts, dirty = self._obuf[0], self._ocount[0], self._odirty
+        crc, crc_bytes = _crc16, _CRC_BYTES
+        for i, pl in zip(ii, payloads):
+            if silent[i]:
+                continue
+            s = seqs[i]
+            seqs[i] = (s + 1) & 0xFF
+            body = hdr(plen, 0, 0, s, sysids[i], 1, lo, hi) + pl
+            buf = bufs[i]
+            if not buf:
+                dirty.append(i)
+            elif len(buf) > limit:
+                self._send_buf(0, i)
+            buf += b"\xfd"
+            buf += body
+            buf += crc_bytes[crc(extra, crc(body))]
+            counts[i] += 1
+
+    def _queue(self, link: int, i: int, pkt: bytes) -> None:
+        buf = self._obuf[link][i]
+        if not buf:
+            self._odirty.append(link * self.n + i)
+        elif len(buf) + len(pkt) > MAX_DATAGRAM:
+            self._send_buf(link, i)  # still listed in _odirty, for what comes next
+        buf += pkt
+        self._ocount[link][i] += 1
+
+    def _send_buf(self, link: int, i: int) -> None:
+        buf = self._obuf[link][i]
+        count = self._ocount[link][i]
+        self._ocount[link][i] = 0
+        data = bytes(buf)
+        buf.clear()
+        sock, dest = (self.api_sock[i], self.api_dest[i]) if link == 0 else (self.gcs_sock[i], self.gcs_dest)
+        if self.cfg.latency_s or self.cfg.jitter_s:
+            self._delay(("tx", sock, data, dest, count), sock)
+        else:
+            self._sendto(sock, data, dest, count)
+
+    def _flush_out(self) -> None:
+        """Send every datagram filled so far."""
+        dirty = self._odirty
+        if not dirty:
+            return
+        self._odirty = []
+        if not self._plain:
+            n = self.n
+            for k in dirty:
+                link, i = divmod(k, n)
+                if self._obuf[link][i]:
+                    self._send_buf(link, i)
+            return
+        bufs, counts, socks, dests = self._obuf[0], self._ocount[0], self.api_sock, self.api_dest
+        sent = failed = 0
+        for i in dirty:
+            buf = bufs[i]
+            if not buf:
+                continue
+            c = counts[i]
+            counts[i] = 0
+            try:
+                socks[i].sendto(buf, dests[i])
+                sent += c
+            except OSError:
+                failed += c
+            buf.clear()
+        self.stats["tx"] += sent
+        if failed:
+            self.stats["send_errors"] += failed
+
+    def _sendto(self, sock: socket.socket, pkt: bytes, dest, count: int = 1) -> None:
         try:
             sock.sendto(pkt, dest)
-            self.stats["tx"] += 1
+            self.stats["tx"] += count
         except OSError:
-            self.stats["send_errors"] += 1
+            self.stats["send_errors"] += count
 
     def _delay(self, item: tuple, key) -> None:
         cfg = self.cfg
@@ -545,7 +655,7 @@ class Simulator:
         while q and q[0][0] <= now:
             _, _, item = heapq.heappop(q)
             if item[0] == "tx":
-                self._sendto(item[1], item[2], item[3])
+                self._sendto(item[1], item[2], item[3], item[4])
             else:
                 _, i, link, data = item
                 if not self.silent_l[i]:
@@ -565,14 +675,14 @@ class Simulator:
 
     def _send_stream(self, s: int, idx: np.ndarray, now: float) -> None:
         f = self.fleet
-        emit = self._emit
-        boot_ms = ((now - self.boot_time[idx]) * 1000.0).astype(np.int64).clip(0, 2**32 - 1).tolist()
+        boot_ms = ((now - self.boot_time[idx]) * 1000.0).astype(np.int64).clip(0, 2**32 - 1)
         if s in (S_GPI, S_LPN):
-            ok = np.array([self.gps_ok_l[i] for i in idx.tolist()], dtype=bool)
-            idx = idx[ok]  # no position without GPS
-            if idx.size == 0:
-                return
-            boot_ms = [b for b, k in zip(boot_ms, ok.tolist()) if k]
+            ok = ~(self.gps_lost_until[idx] > now)  # no position without GPS
+            if not ok.all():
+                idx, boot_ms = idx[ok], boot_ms[ok]
+                if idx.size == 0:
+                    return
+        boot_ms = boot_ms.tolist()
         ii = idx.tolist()
         if s == S_GPI:
             p, v = f.pos[idx], f.vel[idx]
@@ -581,45 +691,37 @@ class Simulator:
             lon = np.round(geo[:, 1] * 1e7).astype(np.int64).tolist()
             alt = np.round(geo[:, 2] * 1000).astype(np.int64).tolist()
             rel = np.round((f.home[idx, 2] - p[:, 2]) * 1000).astype(np.int64).tolist()
-            vcm = np.clip(np.round(v * 100), -32768, 32767).astype(np.int64).tolist()
+            vcm = np.clip(np.round(v * 100), -32768, 32767).astype(np.int64).T.tolist()
             hdg = (np.round(np.degrees(f.yaw[idx]) * 100).astype(np.int64) % 36000).tolist()
             mt = MT[33]
-            pack = mt.layout.pack
-            for k, i in enumerate(ii):
-                vc = vcm[k]
-                emit(i, mt, pack(boot_ms[k], lat[k], lon[k], alt[k], rel[k], vc[0], vc[1], vc[2], hdg[k]))
+            self._emit_many(mt, ii, map(mt.layout.pack, boot_ms, lat, lon, alt, rel, vcm[0], vcm[1], vcm[2], hdg))
         elif s == S_LPN:
-            rel = (f.pos[idx] - f.home[idx]).tolist()
-            v = f.vel[idx].tolist()
+            rel = (f.pos[idx] - f.home[idx]).T.tolist()
+            v = f.vel[idx].T.tolist()
             mt = MT[32]
-            pack = mt.layout.pack
-            for k, i in enumerate(ii):
-                r, vv = rel[k], v[k]
-                emit(i, mt, pack(boot_ms[k], r[0], r[1], r[2], vv[0], vv[1], vv[2]))
+            self._emit_many(mt, ii, map(mt.layout.pack, boot_ms, rel[0], rel[1], rel[2], v[0], v[1], v[2]))
         elif s == S_ATT:
             a = f.acc[idx]
-            c, sn = np.cos(f.yaw[idx]), np.sin(f.yaw[idx])
+            yaw_a = f.yaw[idx]
+            c, sn = np.cos(yaw_a), np.sin(yaw_a)
             fwd = c * a[:, 0] + sn * a[:, 1]
             right = -sn * a[:, 0] + c * a[:, 1]
             roll = np.arctan2(right, 9.80665).tolist()  # tilt that makes the horizontal acceleration
             pitch = (-np.arctan2(fwd, 9.80665)).tolist()
-            yaw = f.yaw[idx].tolist()
-            rate = np.where(np.isfinite(f.sp_yaw_rate[idx]) & (f.mode[idx] == Mode.EXTERNAL), f.sp_yaw_rate[idx], 0.0).tolist()
+            yaw = yaw_a.tolist()
+            yr = f.sp_yaw_rate[idx]
+            rate = np.where(np.isfinite(yr) & (f.mode[idx] == Mode.EXTERNAL), yr, 0.0).tolist()
+            zeros = [0.0] * len(ii)
             mt = MT[30]
-            pack = mt.layout.pack
-            for k, i in enumerate(ii):
-                emit(i, mt, pack(boot_ms[k], roll[k], pitch[k], yaw[k], 0.0, 0.0, rate[k]))
+            self._emit_many(mt, ii, map(mt.layout.pack, boot_ms, roll, pitch, yaw, zeros, zeros, rate))
         elif s == S_HB:
-            for i in ii:
-                self._heartbeat(i)
+            self._heartbeats(ii, idx)
         elif s == S_SYS:
-            for i in ii:
-                self._sys_status(i)
+            self._emit_many(MT[1], ii, [self._sys_status_payload(self.gps_ok_l[i]) for i in ii])
         elif s == S_EXT:
             ls = f.landed_state()[idx].tolist()
             mt = MT[245]
-            for k, i in enumerate(ii):
-                emit(i, mt, mt.pack_kw(vtol_state=0, landed_state=ls[k]))
+            self._emit_many(mt, ii, [_EXT_PAYLOAD[x] for x in ls])
         elif s == S_GPS:
             p, v = f.pos[idx], f.vel[idx]
             geo = self.geo.geodetic(idx, p)
@@ -630,33 +732,46 @@ class Simulator:
             cog = (np.round(np.degrees(np.arctan2(v[:, 1], v[:, 0])) * 100).astype(np.int64) % 36000).tolist()
             usec = (np.maximum(now - self.boot_time[idx], 0) * 1e6).astype(np.int64).tolist()
             mt = MT[24]
+            pls = []
             for k, i in enumerate(ii):
                 if self.gps_ok_l[i]:
                     pl = mt.pack_kw(time_usec=usec[k], lat=lat[k], lon=lon[k], alt=alt[k], eph=80, epv=120, vel=gs[k],
                                     cog=cog[k], fix_type=3, satellites_visible=12)
                 else:
                     pl = mt.pack_kw(time_usec=usec[k], eph=65535, epv=65535, vel=65535, cog=65535, fix_type=1)
-                emit(i, mt, pl)
+                pls.append(pl)
+            self._emit_many(mt, ii, pls)
         elif s == S_HOME:
-            for i in ii:
-                self._home(i, -1)
+            self._emit_many(MT[242], ii, [self._home_pl(i) for i in ii])
+
+    def _heartbeats(self, ii: list[int], idx: np.ndarray) -> None:
+        """HEARTBEAT of vehicles ii (= idx); the payload is cached by everything it depends on."""
+        f = self.fleet
+        cache = self._hb_payload
+        keys = zip([self.flavour_l[i] for i in ii], f.mode[idx].tolist(), f.mode_code[idx].tolist(),
+                   f.in_air()[idx].tolist(), f.armed[idx].tolist(), [self.gps_ok_l[i] for i in ii])
+        pls = []
+        for key in keys:
+            pl = cache.get(key)
+            if pl is None:
+                fl, mode, code, in_air, armed, gps_ok = key
+                base, custom = ap.heartbeat_mode(fl, mode, code, in_air)
+                if armed:
+                    base |= ap.MAV_MODE_FLAG_SAFETY_ARMED
+                status = 4 if armed else 3  # MAV_STATE_ACTIVE / STANDBY
+                if not gps_ok and armed:
+                    status = 5  # CRITICAL
+                autopilot = ap.FLAVOURS["px4" if fl == 0 else "ardupilot"].autopilot
+                pl = cache[key] = MT[0].layout.pack(custom, 2, autopilot, base, status, 3)
+            pls.append(pl)
+        self._emit_many(MT[0], ii, pls)
 
     def _heartbeat(self, i: int) -> None:
-        f = self.fleet
-        mode = int(f.mode[i])
-        base, custom = ap.heartbeat_mode(self.flavour_l[i], mode, int(f.mode_code[i]), f.in_air_one(i))
-        armed = bool(f.armed[i])
-        if armed:
-            base |= ap.MAV_MODE_FLAG_SAFETY_ARMED
-        status = 4 if armed else 3  # MAV_STATE_ACTIVE / STANDBY
-        if not self.gps_ok_l[i] and armed:
-            status = 5  # CRITICAL
-        self._emit(i, MT[0], MT[0].layout.pack(custom, 2, ap.FLAVOURS[self.cfg.flavours[i]].autopilot, base, status, 3))
+        self._heartbeats([i], np.array([i]))
 
-    def _sys_status(self, i: int) -> None:
+    def _sys_status_payload(self, ok: bool) -> bytes:
         # Health bits of sensors that are not present are set too (nothing is failing there), so
         # that a GCS does not read a missing geofence as a breach.
-        ok = self.gps_ok_l[i]
         pl = self._sys_payload.get(ok)
         if pl is None:
             health = HEALTH_ALL if ok else HEALTH_ALL & ~SENSOR_GPS & ~SENSOR_PREARM
@@ -664,16 +779,22 @@ class Simulator:
                 onboard_control_sensors_present=SENSORS, onboard_control_sensors_enabled=SENSORS,
                 onboard_control_sensors_health=health, load=200, voltage_battery=16200, current_battery=-1,
                 battery_remaining=100)
-        self._emit(i, MT[1], pl)
+        return pl
 
-    def _home(self, i: int, link: int) -> None:
+    def _sys_status(self, i: int) -> None:
+        self._emit(i, MT[1], self._sys_status_payload(self.gps_ok_l[i]))
+
+    def _home_pl(self, i: int) -> bytes:
         pl = self._home_payload.get(i)
         if pl is None:  # home never moves: pack it once (time_usec 0: unknown)
             g = self.home_geo[i]
             pl = self._home_payload[i] = MT[242].pack_kw(
                 latitude=int(round(g[0] * 1e7)), longitude=int(round(g[1] * 1e7)), altitude=int(round(g[2] * 1000)),
                 x=0.0, y=0.0, z=0.0, q=[1.0, 0.0, 0.0, 0.0])
-        self._emit(i, MT[242], pl, link)
+        return pl
+
+    def _home(self, i: int, link: int) -> None:
+        self._emit(i, MT[242], self._home_pl(i), link)
 
     def _autopilot_version(self, i: int, link: int) -> None:
         fl = self.flavour_l[i]
@@ -695,26 +816,39 @@ class Simulator:
 
     # ------------------------------------------------------------------ receiving
     def _on_readable(self, sock: socket.socket, data: tuple[int, int]) -> None:
+        # One datagram per readiness event: epoll is level-triggered, so the next poll reports
+        # the socket again while more are queued (bounded: one busy socket cannot starve the
+        # tick, and no failing recv is spent on finding the queue empty).
         i, link = data
-        cfg = self.cfg
-        for _ in range(64):  # bounded: one busy socket cannot starve the tick
-            try:
-                buf = sock.recv(2048)
-            except (BlockingIOError, InterruptedError):
+        try:
+            buf = sock.recv(2048)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:  # ICMP port unreachable reported on the socket, and the like
+            self.stats["send_errors"] += 1
+            return
+        if self.silent_l[i]:
+            self.stats["rx_dropped"] += 1
+            return
+        if self._fast_rx:
+            # The common case, a datagram holding one unsigned SET_POSITION_TARGET_LOCAL_NED,
+            # without building a Packet (parse() takes every other case, with the same checks).
+            n = len(buf)
+            if (n >= 12 and buf[0] == 0xFD and buf[7] == 84 and n == buf[1] + 12 and not buf[2] and not buf[8]
+                    and not buf[9] and _crc16(_SPT_EXTRA, _crc16(buf[1:n - 2])) == buf[n - 2] | (buf[n - 1] << 8)):
+                self.stats["rx"] += 1
+                self._setpoint(i, buf[10:n - 2])
                 return
-            except OSError:  # ICMP port unreachable reported on the socket, and the like
-                self.stats["send_errors"] += 1
-                continue
-            if self.silent_l[i]:
-                self.stats["rx_dropped"] += 1
-                continue
-            if cfg.loss_down and self.rng.random() < cfg.loss_down:
-                self.stats["rx_dropped"] += 1
-                continue
-            if cfg.latency_s or cfg.jitter_s:
-                self._delay(("rx", i, link, buf), (i, link))
-                continue
             self._on_datagram(i, link, buf)
+            return
+        cfg = self.cfg
+        if cfg.loss_down and self.rng.random() < cfg.loss_down:
+            self.stats["rx_dropped"] += 1
+            return
+        if cfg.latency_s or cfg.jitter_s:
+            self._delay(("rx", i, link, buf), (i, link))
+            return
+        self._on_datagram(i, link, buf)
 
     def _on_datagram(self, i: int, link: int, buf: bytes) -> None:
         key = self.cfg.signing_key
@@ -733,8 +867,13 @@ class Simulator:
                 elif pkt.msgid in SIGNED_ONLY:
                     self.stats["unsigned_rejected"] += 1
                     continue
+            if pkt.msgid == 84:
+                self._setpoint(i, pkt.payload)
+                continue
             h = self._handlers.get(pkt.msgid)
             if h is not None:
+                if self._sp_pending:
+                    self._apply_setpoints()  # a command sees every setpoint that came before it
                 h(i, link, pkt)
 
     def _for_me(self, i: int, target_system: int, target_component: int | None = None) -> bool:
@@ -744,15 +883,21 @@ class Simulator:
         return target_component is None or target_component in (0, 1)
 
     def _on_setpoint(self, i: int, link: int, pkt) -> None:
-        (_, x, y, z, vx, vy, vz, _afx, _afy, _afz, yaw, yaw_rate, mask, tsys, tcomp, frame_) = MT_SPT.unpack(pkt.payload)[:16]
-        if not self._for_me(i, tsys, tcomp):
+        self._setpoint(i, pkt.payload)
+
+    def _setpoint(self, i: int, payload: bytes) -> None:
+        """Check one SET_POSITION_TARGET_LOCAL_NED; an accepted one waits in _sp_pending for the tick."""
+        (_, x, y, z, vx, vy, vz, _afx, _afy, _afz, yaw, yaw_rate, mask, tsys, tcomp, frame_) = MT_SPT.unpack(payload)[:16]
+        if tsys != 0 and tsys != self.sysids[i]:
+            self.stats["ignored_other_sysid"] += 1
             return
-        f = self.fleet
+        if tcomp != 0 and tcomp != 1:
+            return
         kind = ACCEPTED_MASKS.get((frame_, mask & 0x3FF))
         finite = True
-        if kind in (SP_VEL, SP_POSVEL):
+        if kind == SP_VEL or kind == SP_POSVEL:
             finite = math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)
-        if kind in (SP_POS, SP_POSVEL):
+        if kind == SP_POS or kind == SP_POSVEL:
             finite = finite and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
         if kind is None or not finite:
             self.rejected[i] += 1
@@ -762,21 +907,50 @@ class Simulator:
                 self._statustext(i, 4, f"setpoint rejected: frame {frame_} type_mask 0x{mask:04X}")
             return
         if self.flavour_l[i] == 1:
+            f = self.fleet
             if f.mode[i] == Mode.TAKEOFF:
                 f.mode[i] = Mode.EXTERNAL  # a GUIDED target ends the GUIDED takeoff, as on ArduPilot
             elif f.mode[i] != Mode.EXTERNAL:
                 return  # ArduPilot ignores targets outside GUIDED
         self.stats["setpoints"] += 1
-        f.sp_kind[i] = kind
-        f.sp_body[i] = frame_ == 8
-        if kind != SP_POS:
-            f.sp_vel[i] = (vx, vy, vz)
-        if kind != SP_VEL:
-            h = f.home[i]
-            f.sp_pos[i] = (h[0] + x, h[1] + y, h[2] + z)
-        f.sp_yaw[i] = yaw if not (mask & MASK_YAW_IGNORE) and math.isfinite(yaw) else math.nan
-        f.sp_yaw_rate[i] = yaw_rate if not (mask & MASK_YAW_RATE_IGNORE) and math.isfinite(yaw_rate) else math.nan
-        f.sp_time[i] = self.sim_now
+        has_vel, has_pos = kind != SP_POS, kind != SP_VEL
+        if not has_vel:
+            vx = vy = vz = 0.0
+        if not has_pos:
+            x = y = z = 0.0
+        yaw = yaw if not (mask & MASK_YAW_IGNORE) and math.isfinite(yaw) else math.nan
+        yaw_rate = yaw_rate if not (mask & MASK_YAW_RATE_IGNORE) and math.isfinite(yaw_rate) else math.nan
+        pend = self._sp_pending
+        prev = pend.get(i)
+        if prev is not None and not (has_vel and has_pos):  # keep the earlier one's part this one leaves alone
+            if not has_vel and prev[10]:
+                vx, vy, vz, has_vel = prev[2], prev[3], prev[4], True
+            if not has_pos and prev[11]:
+                x, y, z, has_pos = prev[5], prev[6], prev[7], True
+        pend[i] = (kind, frame_ == 8, vx, vy, vz, x, y, z, yaw, yaw_rate, has_vel, has_pos)
+
+    def _apply_setpoints(self) -> None:
+        """Write the setpoints accepted since the last call into the fleet's arrays, in one step."""
+        pend = self._sp_pending
+        if not pend:
+            return
+        self._sp_pending = {}
+        f = self.fleet
+        idx = np.fromiter(pend, dtype=np.int64, count=len(pend))
+        a = np.array(list(pend.values()), dtype=np.float64)
+        f.sp_kind[idx] = a[:, 0]
+        f.sp_body[idx] = a[:, 1] != 0
+        hv, hp = a[:, 10] != 0, a[:, 11] != 0
+        if hv.all():
+            f.sp_vel[idx] = a[:, 2:5]
+        elif hv.any():
+            f.sp_vel[idx[hv]] = a[hv, 2:5]
+        if hp.any():
+            j = idx[hp]
+            f.sp_pos[j] = f.home[j] + a[hp, 5:8]
+        f.sp_yaw[idx] = a[:, 8]
+        f.sp_yaw_rate[idx] = a[:, 9]
+        f.sp_time[idx] = self.sim_now
 
     def _on_command_long(self, i: int, link: int, pkt) -> None:
         p1, p2, p3, p4, p5, p6, p7, cmd, tsys, tcomp, _conf = MT_CMD_LONG.unpack(pkt.payload)
