@@ -327,7 +327,10 @@ class GuidanceDaemon:
     def other_claims(self, timeout_s: float | None = None) -> list[ShardClaim]:
         """The claims of every other shard that answers within ``timeout_s``."""
         out = []
-        replies = self.session.get(claim_key(self.keys, "*"), timeout=timeout_s or self.claim_timeout_s)
+        # target ALL: the default (BEST_MATCHING) may ask only the nearest queryable, which for a shard
+        # of the same name is our own, and a conflict by name would go unseen.
+        replies = self.session.get(claim_key(self.keys, "*"), target=zenoh.QueryTarget.ALL,
+                                   timeout=timeout_s or self.claim_timeout_s)
         for reply in replies:
             if reply.ok is None:
                 continue
