@@ -27,9 +27,10 @@ the bench waits ``--settle`` s, then measures for ``--seconds`` s: CPU of every 
   (the last 10), the one whose setpoint, rotated from the swarm plane to the vehicle's home
   plane as the bridge does (``adapters.geo.NedRotation``) and rounded to float32, equals
   the arrival's vx, vy (within 1e-6 m/s: exact up to the float32 rounding). Past 255
-  vehicles system ids repeat, so every vehicle with that system id is a candidate. An
-  arrival that two different ticks (or vehicles) match equally is ambiguous and left out
-  (counted). A (vehicle, tick) pair's latency is its first matching arrival minus the
+  vehicles system ids repeat, so every vehicle with that system id is a candidate; an
+  arrival that two vehicles match is ambiguous and left out (counted). When consecutive
+  ticks gave one vehicle the identical value (a tick with no new input), the arrival is
+  given to the latest of them (the bridge forwards each fresh setpoint once; counted). A (vehicle, tick) pair's latency is its first matching arrival minus the
   tick's ``t``; later arrivals of the same value are the tick's resends. Pairs with no
   arrival are counted as not delivered (a newer setpoint replaced it first).
 * **Input age at tick**: ``state_age_s`` (age of each guided UAV's newest state on the
@@ -105,6 +106,40 @@ connect_timeout_s = 300.0
 position_timeout_s = 300.0
 takeoff_timeout_s = 300.0
 """
+
+
+def port_block(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:
+    """The first of n consecutive free UDP ports *below* the kernel's ephemeral range.
+
+    The stand-in binds one ephemeral port per vehicle before the bridge opens its udpin
+    ports; a block inside the ephemeral range (what ``free_udp_base`` returns) can then be
+    taken from under the bridge (seen at N = 100: one vehicle never connected).
+    """
+    import random
+    import socket
+
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    hi = low - n
+    if hi <= 10000:
+        raise RuntimeError(f"no room for {n} ports below the ephemeral range ({low})")
+    for _ in range(tries):
+        base = random.randint(10000, hi)
+        socks = []
+        try:
+            for port in range(base, base + n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((host, port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no block of {n} free UDP ports below {low}")
 
 
 def cpu_seconds(pid: int) -> float:
@@ -215,6 +250,7 @@ def match(rec: dict, arrivals: np.ndarray, rot: np.ndarray, sysids: np.ndarray, 
     tol_v = tol + 1e-6 * np.abs(a_v).max(axis=1)
     n_match = np.zeros(a_t.shape[0], dtype=np.int64)  # (vehicle, tick) candidates that match each arrival
     best_row = np.full(a_t.shape[0], -1, dtype=np.int64)
+    repeats = np.zeros(a_t.shape[0], dtype=np.int64)
     for v in range(n_veh):
         s0, s1 = starts[v], starts[v + 1]
         if s1 == s0:
@@ -228,12 +264,13 @@ def match(rec: dict, arrivals: np.ndarray, rot: np.ndarray, sysids: np.ndarray, 
         cand_c = np.clip(cand, 0, None)
         err = np.abs(exp_s[s0:s1][cand_c] - a_v[sel][:, None, :]).max(axis=2)
         hit = ok & (err <= tol_v[sel][:, None])
-        n_match[sel] += hit.sum(axis=1)
-        k = np.argmax(hit, axis=1)
         has = hit.any(axis=1)
+        n_match[sel] += has  # vehicles that match (one counts once, however many of its ticks repeat the value)
+        repeats[sel] += np.maximum(hit.sum(axis=1) - 1, 0)
+        k = np.argmax(hit, axis=1)  # the latest of its matching ticks
         best_row[sel[has]] = s0 + cand_c[np.nonzero(has)[0], k[has]]
     matched = n_match >= 1
-    ambiguous = n_match > 1  # the same value in two ticks (or two vehicles): which one sent it is unknown
+    ambiguous = n_match > 1  # two vehicles (same system id past 255) carry the same value: left out
     good = n_match == 1
     rows = best_row[good]
     at = a_t[good]
@@ -257,6 +294,7 @@ def match(rec: dict, arrivals: np.ndarray, rot: np.ndarray, sysids: np.ndarray, 
         "matched_first": int(first.sum()),
         "resends": int((~first).sum()),
         "ambiguous_arrivals": int(ambiguous.sum()),
+        "arrivals_value_repeated_by_ticks": int((good & (repeats > 0)).sum()),
         "unmatched_arrivals": int((~matched).sum()),
         "arrivals_in_window": int(((a_t >= t_lo) & (a_t <= t_hi)).sum()),
         "unmatched_in_window": int((~matched & (a_t >= t_lo) & (a_t <= t_hi)).sum()),
@@ -315,10 +353,9 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     from guidance.frames import GeoOrigin, swarm_to_geodetic
     from guidance.scenario import load_scenario
     from guidance.zenoh_session import build_config, free_tcp_port
-    from sitl.testing import free_udp_base
 
     py = sys.executable
-    port_base = free_udp_base(n)
+    port_base = port_block(n)
     side = int(np.ceil(np.sqrt(n)))
     path = work / f"bench-pipeline-{n}.toml"
     path.write_text(SCENARIO.format(n=n, port_base=port_base, o=-3.0 * (side - 1)))
