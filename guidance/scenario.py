@@ -359,7 +359,7 @@ class ZenohSection(_Section):
     """Zenoh settings; ``prefix`` defaults to ``swarm/{scenario name}``."""
 
     prefix: str | None = None
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: Literal["peer", "client", "router"] = "client"
     connect: list[str] = []
     listen: list[str] = []
 

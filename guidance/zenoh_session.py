@@ -2,9 +2,14 @@
 
 Precedence, highest first: command-line flags (``--mode``, ``--connect``, ``--listen``,
 ``--cfg KEY:VALUE``), a ``--zenoh-config FILE`` (JSON5), the scenario's ``[zenoh]``
-section, then the defaults: peer mode, multicast scouting off, connect to the local
+section, then the defaults: client mode, multicast scouting off, connect to the local
 router endpoint ``tcp/127.0.0.1:7447`` (``swarm-guidance router`` opens one; ``up``
 opens its own on a free port). Nothing depends on multicast, so tests never do.
+
+Why client and not peer by default: two peers that reach each other only through a router
+(neither listening) were seen to exchange nothing with eclipse-zenoh 1.10, while clients
+of the same router do. A client waits up to ``CONNECT_TIMEOUT_MS`` for its router, so the
+parts may start in any order.
 See ``docs/zenoh.md`` for multi-host set-ups (``zenohd`` or a Python router).
 """
 
@@ -29,6 +34,8 @@ __all__ = [
 ]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_MODE = "client"
+CONNECT_TIMEOUT_MS = 10_000
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +49,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(
-    mode: str = "peer",
+    mode: str = DEFAULT_MODE,
     connect: list[str] | None = None,
     listen: list[str] | None = None,
     file: str | Path | None = None,
@@ -51,7 +58,9 @@ def build_config(
     """A zenoh.Config with scouting off and explicit endpoints."""
     cfg = zenoh.Config.from_file(str(file)) if file else zenoh.Config()
     if not file or mode:
-        cfg.insert_json5("mode", json.dumps(mode or "peer"))
+        cfg.insert_json5("mode", json.dumps(mode or DEFAULT_MODE))
+    if (mode or DEFAULT_MODE) == "client" and not file:
+        cfg.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     if connect is not None:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
@@ -69,7 +78,7 @@ def config_from_args(args: argparse.Namespace, scenario: Any | None = None) -> z
     """The session config for a command from its parsed flags and scenario."""
     z = getattr(scenario, "zenoh", None)
     file = getattr(args, "zenoh_config", None)
-    mode = getattr(args, "mode", None) or (None if file else (z.mode if z else "peer"))
+    mode = getattr(args, "mode", None) or (None if file else (z.mode if z else DEFAULT_MODE))
     connect = getattr(args, "connect", None)
     listen = getattr(args, "listen", None)
     if not file:

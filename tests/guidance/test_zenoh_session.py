@@ -25,7 +25,7 @@ def test_defaults_connect_to_local_router_with_scouting_off() -> None:
     cfg = config_from_args(parse([]))
     assert DEFAULT_ENDPOINT in cfg.get_json("connect/endpoints")
     assert cfg.get_json("scouting/multicast/enabled") == "false"
-    assert cfg.get_json("mode") == '"peer"'
+    assert cfg.get_json("mode") == '"client"'
 
 
 def test_flags_override_and_cfg_inserts() -> None:
@@ -63,3 +63,23 @@ def test_router_command_relays_between_clients() -> None:
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
+
+
+def test_two_parts_with_default_settings_meet_through_a_router() -> None:
+    """The default mode must work through a router (two peers that do not listen do not)."""
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    from guidance.zenoh_session import router_config
+
+    got: list[bytes] = []
+    arrived = threading.Event()
+    with zenoh.open(router_config([ep])):
+        a_cfg, b_cfg = config_from_args(parse(["--connect", ep])), config_from_args(parse(["--connect", ep]))
+        with zenoh.open(a_cfg) as a, zenoh.open(b_cfg) as b:
+            sub = b.declare_subscriber("swarm/t/**", lambda s: (got.append(s.payload.to_bytes()), arrived.set()))
+            deadline = time.monotonic() + 5
+            while not arrived.is_set() and time.monotonic() < deadline:
+                a.put("swarm/t/x", b"default")
+                arrived.wait(0.1)
+            sub.undeclare()
+    assert got and got[0] == b"default"
