@@ -518,7 +518,10 @@ class Bridge:
                 now = time.monotonic()
                 if now < next_tick:
                     continue
+                io = self.io
                 for v in self.vehicles:
+                    if io.fresh_pending():  # a long tick (many vehicles) must not hold fresh setpoints back
+                        self._forward_fresh()
                     v.link.pump()
                     v.tick(now)
                     fd = v.link.fileno()

@@ -144,6 +144,10 @@ class ZenohIO:
         """A descriptor that turns readable when a fresh setpoint arrived (for the bridge's selector)."""
         return self._wake_r.fileno()
 
+    def fresh_pending(self) -> bool:
+        """True when a wake-up is pending (cheap: one attribute read, for polling inside a long loop)."""
+        return self._wake_pending
+
     def take_fresh(self) -> set[int]:
         """The UAV ids with a setpoint received since the last call; clears the wake-up.
 
