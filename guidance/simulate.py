@@ -158,23 +158,32 @@ def simulate(
     )
 
 
-def write_run_log(result: SimResult, scenario: Scenario, path: str | Path) -> Path:
+BATCH_ABOVE = 64  # UAVs: above this a simulated run log carries states and setpoints as batches
+
+
+def write_run_log(result: SimResult, scenario: Scenario, path: str | Path, batch: bool | None = None) -> Path:
     """Write a simulated run as an MCAP run log, as the live recorder would have seen it.
 
-    Each sample becomes the Zenoh messages of that instant: the target, every obstacle,
-    every UAV's state and setpoint, stamped with the scenario time.
+    Each sample becomes the Zenoh messages of that instant, stamped with the scenario time:
+    the target, every obstacle, and every UAV's state and setpoint, on per-UAV keys, or
+    (``batch``, default above BATCH_ABOVE UAVs) as one StateBatch and one SetpointBatch,
+    which keeps large swarms from being slow because of the log (2 messages a sample
+    instead of 2 N).
     """
     from guidance import wire
     from guidance.law import BRANCH_NAMES
     from guidance.runlog import RunLogWriter
 
     keys = wire.Keys(scenario.prefix)
+    n = len(result.ids)
+    batch = n > BATCH_ABOVE if batch is None else batch
     meta = {"source": "simulate", "scenario": scenario.name, "scenario_path": scenario.path,
             "scenario_toml": Path(scenario.path).read_text() if scenario.path else "",
-            "count": str(len(result.ids))}
+            "count": str(n)}
     state_keys = [keys.state(i) for i in result.ids]
     setpoint_keys = [keys.setpoint(i) for i in result.ids]
     obstacle_keys = [keys.obstacle(name) for name in result.obstacle_names]
+    zeros = [0.0] * n
     with RunLogWriter(path, scenario.prefix, meta, flush_s=0) as w:
         for k, t in enumerate(result.t.tolist()):
             tx, ty, tvx, tvy = result.target[k].tolist()
@@ -182,6 +191,15 @@ def write_run_log(result: SimResult, scenario: Scenario, path: str | Path) -> Pa
             for key, name, row in zip(obstacle_keys, result.obstacle_names, result.obstacles[k].tolist()):
                 w.write_payload(key, wire.ObstacleState(t=t, st=t, name=name, x=row[0], y=row[1], vx=row[2],
                                                         vy=row[3], radius=row[4]), t)
+            if batch:
+                pos, vel, sp = result.positions[k], result.velocities[k], result.setpoints[k]
+                w.write_payload(keys.state_batch("simulate"), wire.StateBatch(
+                    t=t, ids=list(result.ids), x=pos[:, 0].tolist(), y=pos[:, 1].tolist(), z=zeros,
+                    vx=vel[:, 0].tolist(), vy=vel[:, 1].tolist(), vz=zeros), t)
+                w.write_payload(keys.setpoint_batch("simulate"), wire.SetpointBatch(
+                    t=t, ids=list(result.ids), vx=sp[:, 0].tolist(), vy=sp[:, 1].tolist(),
+                    branch=result.branch[k].tolist(), input_age_s=zeros), t)
+                continue
             pos, vel, sp = result.positions[k].tolist(), result.velocities[k].tolist(), result.setpoints[k].tolist()
             br = result.branch[k].tolist()
             for j, uid in enumerate(result.ids):

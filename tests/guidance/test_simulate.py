@@ -15,7 +15,7 @@ from guidance.analysis import series_from_log, series_from_sim, summarize
 from guidance.law import evaluate
 from guidance.runlog import read_run_log
 from guidance.scenario import load_scenario
-from guidance.simulate import simulate, step_kinematics, write_run_log
+from guidance.simulate import BATCH_ABOVE, simulate, step_kinematics, write_run_log
 
 SUMMARY_KEYS = {"min_separation_m", "min_clearance_m", "final_distance_m", "capture_time_s", "passed"}
 
@@ -89,7 +89,10 @@ def test_scale_scenarios_complete_with_checked_summary(name: str, n: int, tmp_pa
     assert s["passed"] is True
     runlog = read_run_log(out)
     assert not runlog.truncated and runlog.metadata["source"] == "simulate"
-    assert len(runlog.samples) == s["samples"] * (1 + 2 + 2 * n)  # target, 2 obstacles, state+setpoint per UAV
+    per_sample = 2 * n if n <= BATCH_ABOVE else 2  # state + setpoint per UAV, or one batch of each
+    assert len(runlog.samples) == s["samples"] * (1 + 2 + per_sample)  # + the target and 2 obstacles
+    series = series_from_log(runlog)
+    assert series.positions.shape == (s["samples"], n, 2) and np.isfinite(series.positions).all()
 
 
 def test_first_order_kinematics_respects_limits() -> None:
