@@ -247,6 +247,7 @@ class GuidanceDaemon:
         self._batch_pub: zenoh.Publisher | None = None
         self._metrics_pub: zenoh.Publisher | None = None
         self._inputs_pub: zenoh.Publisher | None = None
+        self._own_array: np.ndarray | None = None  # the shard's ids, sorted, built once
         self._started = False
         self._closed = False
 
@@ -398,8 +399,12 @@ class GuidanceDaemon:
         law_ids = st.ids[usable]
         q_law = q[usable]
         age_law = age[usable]
-        own = np.ones(law_ids.shape[0], dtype=bool) if self.uav_ids is None else np.isin(
-            law_ids, np.fromiter(self.uav_ids, dtype=np.int64, count=len(self.uav_ids)))
+        if self.uav_ids is None:
+            own = np.ones(law_ids.shape[0], dtype=bool)
+        else:
+            if self._own_array is None:
+                self._own_array = np.sort(np.fromiter(self.uav_ids, dtype=np.int64, count=len(self.uav_ids)))
+            own = np.isin(law_ids, self._own_array)
         self.last_counts = {"live": int(np.count_nonzero(fresh)), "stale": int(np.count_nonzero(extrap)),
                             "dropped": int(np.count_nonzero(~usable)), "own": int(np.count_nonzero(own))}
 
@@ -413,14 +418,19 @@ class GuidanceDaemon:
             reason = "no target received yet"
         elif now - tgt.rx > self.target_stale_s:
             reason = f"target stale: last sample {now - tgt.rx:.2f} s ago (> target_stale_s {self.target_stale_s:g} s)"
-        order = np.argsort(law_ids[own], kind="stable")
-        ids_out = law_ids[own][order]
+        own_ids = law_ids[own]
+        if own_ids.shape[0] < 2 or bool((own_ids[1:] > own_ids[:-1]).all()):
+            order = slice(None)  # already ascending (the usual case: slots follow the ids): no sort, no copy
+        else:
+            order = np.argsort(own_ids, kind="stable")
+        ids_out = own_ids[order]
+        own_age = age_law[own][order]
         k = ids_out.shape[0]
         if reason or k == 0:
             self._log_hold(reason)
             setpoints = np.zeros((k, 2))
             branch = np.full(k, HOLD if reason else law.TRACKING, dtype=np.int8)
-            input_age = age_law[own][order]
+            input_age = own_age
             target_row = None
         else:
             self._log_hold("")
@@ -430,11 +440,11 @@ class GuidanceDaemon:
             branch = res.branch[own][order]
             # oldest input the UAV's own setpoint used: its state, the target, the obstacles
             oldest_world = max([now - tgt.rx, *obs_age])
-            input_age = np.maximum(age_law[own][order], oldest_world)
+            input_age = np.maximum(own_age, oldest_world)
         return TickResult(ids=ids_out, setpoints=setpoints, branch=branch,
                           input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
                           positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
-                          extrapolated_ids=st.ids[extrap], state_age_s=age_law[own][order],
+                          extrapolated_ids=st.ids[extrap], state_age_s=own_age,
                           law_t=st.t[usable], law_extrapolated=extrap[usable], law_age_s=age_law,
                           target_t=None if target_row is None else tgt.payload.t,
                           obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr)
@@ -466,6 +476,8 @@ class GuidanceDaemon:
     def _log_state_transitions(self, ids: np.ndarray, age: np.ndarray, extrap: np.ndarray, usable: np.ndarray) -> None:
         extrap_now = set(ids[extrap].tolist())
         dropped_now = set(ids[~usable].tolist())
+        if not (extrap_now or dropped_now or self._extrapolating or self._dropped_uavs):
+            return  # the usual tick: nothing stale now or before
         by_id = dict(zip(ids.tolist(), age.tolist()))
         # One line per UAV while few change at once; a summary line when many do (at 10,000
         # UAVs a per-UAV line each would stall the tick).
@@ -520,10 +532,9 @@ class GuidanceDaemon:
                     self.session.put(self.keys.setpoint(uav), sp, encoding=wire.encoding_of(wire.Setpoint),
                                      congestion_control=zenoh.CongestionControl.BLOCK)
         if self._batch_pub is not None:
-            batch = wire.SetpointBatch(t=r.t, ids=r.ids.tolist(), vx=r.setpoints[:, 0].tolist(),
-                                       vy=r.setpoints[:, 1].tolist(), branch=r.branch.tolist(),
-                                       input_age_s=r.input_age_s.tolist())
-            self._batch_pub.put(wire.encode(batch))
+            # the bytes of wire.encode(SetpointBatch(...)), with its checks done in numpy
+            self._batch_pub.put(wire.encode_setpoint_batch(r.t, r.ids, r.setpoints[:, 0], r.setpoints[:, 1],
+                                                           r.branch, r.input_age_s))
         self.setpoints_published += r.ids.shape[0]
         if self._inputs_pub is not None and r.ids.shape[0]:
             self._inputs_pub.put(wire.encode(self.tick_inputs(r)))

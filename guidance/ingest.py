@@ -244,8 +244,8 @@ class Inputs:
         return valid
 
     def _take_batch(self, key: str, raw: bytes, rx: float) -> None:
-        b = wire.decode(raw, wire.StateBatch)
-        ids = np.asarray(b.ids, dtype=np.int64)
+        b = wire.decode_state_batch(raw)  # = wire.decode(raw, StateBatch), checked in numpy
+        ids = b.ids
         # A source usually sends the same ids in the same order: reuse its checked slots.
         cached = self._batch_slots.get(key)
         if cached is not None and np.array_equal(cached[0], ids):
@@ -256,8 +256,8 @@ class Inputs:
             slots = self.states.slots_for(ids)
             if len(self._batch_slots) < 1024:
                 self._batch_slots[key] = (ids, slots)
-        pos = np.stack([np.asarray(b.x, dtype=np.float64), np.asarray(b.y, dtype=np.float64)], axis=1)
-        vel = np.stack([np.asarray(b.vx, dtype=np.float64), np.asarray(b.vy, dtype=np.float64)], axis=1)
+        pos = np.stack([b.x, b.y], axis=1)
+        vel = np.stack([b.vx, b.vy], axis=1)
         self.states.update_slots(slots, pos.reshape(-1, 2), vel.reshape(-1, 2), rx, b.t)
 
     def _take_obstacle(self, key: str, raw: bytes, rx: float) -> None:

@@ -30,9 +30,10 @@ from __future__ import annotations
 
 import math
 import operator
-from typing import Annotated, Literal, TypeVar
+from typing import Annotated, Literal, NamedTuple, TypeVar
 
 import msgspec
+import numpy as np
 
 __all__ = [
     "WireError",
@@ -50,6 +51,9 @@ __all__ = [
     "encode",
     "decode",
     "encoding_of",
+    "StateColumns",
+    "decode_state_batch",
+    "encode_setpoint_batch",
     "MAX_POSITION_M",
     "MAX_SPEED_MPS",
 ]
@@ -362,6 +366,102 @@ def decode(data: bytes | bytearray | memoryview, kind: type[P]) -> P:
     except RecursionError:  # msgspec skips unknown fields recursively: deep nesting raises this
         return _raise("encoding", "nesting too deep")
 
+
+
+# ----------------------------------------------------------------------------- batch fast paths
+# A 10,000-row batch validated in Python (StateBatch.__post_init__: map/max over lists) costs
+# ~10 ms a message; these decode and encode the same bytes with the same checks in numpy.
+class _StateBatchLists(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """StateBatch's fields and types without its Python checks (done in numpy by decode_state_batch)."""
+
+    v: int = 1
+    t: float
+    ids: list[Id]
+    x: list[float]
+    y: list[float]
+    z: list[float]
+    vx: list[float]
+    vy: list[float]
+    vz: list[float]
+
+
+class StateColumns(NamedTuple):
+    """A validated StateBatch as numpy columns: ids (N,) int64, the rest (N,) float64."""
+
+    t: float
+    ids: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    vz: np.ndarray
+
+
+def _check_array(name: str, col: list, n: int, limit: float) -> np.ndarray:
+    if len(col) != n:
+        _raise("schema", f"column `{name}` has {len(col)} values for {n} ids")
+    a = np.array(col, dtype=np.float64)
+    if not np.isfinite(a).all():
+        _raise("non_finite", f"column `{name}`")
+    if n and np.abs(a).max() > limit:
+        _raise("magnitude", f"column `{name}` beyond {limit:g}")
+    return a
+
+
+def decode_state_batch(data: bytes | bytearray | memoryview) -> StateColumns:
+    """``decode(data, StateBatch)`` as numpy columns: the same checks, in the same order, and
+    the same WireError reasons and details, at a fraction of the cost for large batches."""
+    b = decode(data, _StateBatchLists)
+    if b.v != StateBatch.VERSION:
+        _raise("version", f"{StateBatch.KIND} v{b.v} is not understood (this build reads v{StateBatch.VERSION})")
+    if not math.isfinite(b.t):
+        _raise("non_finite", f"`t` is {b.t}")
+    n = len(b.ids)
+    cols = [_check_array(name, getattr(b, name), n, MAX_POSITION_M if name in ("x", "y", "z") else MAX_SPEED_MPS)
+            for name in ("x", "y", "z", "vx", "vy", "vz")]
+    return StateColumns(b.t, np.array(b.ids, dtype=np.int64), *cols)
+
+
+class _SetpointBatchLists(msgspec.Struct, kw_only=True):
+    """SetpointBatch's fields in its order, without its Python checks: encodes to the same bytes."""
+
+    v: int = 1
+    t: float
+    ids: list[int]
+    vx: list[float]
+    vy: list[float]
+    branch: list[int]
+    input_age_s: list[float]
+
+
+def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
+                          input_age_s: np.ndarray) -> bytes:
+    """The bytes of ``encode(SetpointBatch(t=t, ids=..., ...))`` from numpy columns.
+
+    Checked as SetpointBatch checks them (same ValueError): lengths, finite values, speeds.
+    """
+    if not math.isfinite(t):
+        raise ValueError(f"non_finite: `t` is {t}")
+    n = len(ids)
+    vx, vy, input_age_s = (np.asarray(c, dtype=np.float64) for c in (vx, vy, input_age_s))
+    ok = vx.shape == vy.shape == input_age_s.shape == (n,) and (
+        n == 0 or (np.isfinite(input_age_s).all() and np.abs(vx).max() <= MAX_SPEED_MPS
+                   and np.abs(vy).max() <= MAX_SPEED_MPS))  # numpy max propagates NaN
+    for name, a, limit in (("vx", vx, MAX_SPEED_MPS), ("vy", vy, MAX_SPEED_MPS), ("input_age_s", input_age_s, math.inf)):
+        if ok:
+            break  # (NaN fails the <= above, so a non-finite speed is caught here, with its reason)
+        if len(a) != n:
+            raise ValueError(f"schema: column `{name}` has {len(a)} values for {n} ids")
+        if not np.isfinite(a).all():
+            raise ValueError(f"non_finite: column `{name}`")
+        if n and np.abs(a).max() > limit:
+            raise ValueError(f"magnitude: column `{name}` beyond {limit:g}")
+    if len(branch) != n:
+        raise ValueError("schema: column `branch` length differs from `ids`")
+    return _encoder.encode(_SetpointBatchLists(
+        v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).tolist(), vx=vx.tolist(), vy=vy.tolist(),
+        branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist()))
 
 def _raise(reason: str, detail: str):  # noqa: ANN202 - never returns
     raise WireError(reason, detail)

@@ -11,6 +11,7 @@ law's setpoints for the valid UAVs.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 import uuid
@@ -253,3 +254,70 @@ def test_every_reason_is_counted(net):
     assert {r: now.get(r, 0) - before.get(r, 0) for r in bad} == {r: 1 for r in bad}
     assert_setpoints_correct(net, since=sent)
     assert net.daemon.metrics()["dropped"] == now
+
+
+# ----------------------------------------------------------------------------- the numpy batch paths
+_FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**8, 10**8),
+                    st.sampled_from([1e7, -1e7, 1.0000001e7, 1e3, -1000.0001, 0.0, -0.0]))
+_COLUMN = st.lists(_FLOATS, min_size=0, max_size=4)
+
+
+@settings(max_examples=400, deadline=None)
+@given(ids=st.one_of(st.lists(st.integers(-3, 2**31 + 3), max_size=4), st.just("x")),
+       cols=st.fixed_dictionaries({c: _COLUMN for c in ("x", "y", "z", "vx", "vy", "vz")}),
+       v=st.sampled_from([1, 1, 1, 2]), drop=st.sampled_from([None, None, "t", "x", "vz", "ids"]),
+       t=st.one_of(st.floats(0, 2e9), st.just("now")))
+def test_decode_state_batch_matches_the_struct_decode(ids, cols, v, drop, t):
+    """wire.decode_state_batch (the daemon's path) accepts and rejects exactly what decode(StateBatch) does,
+    with the same reason and detail, and gives the same values."""
+    obj = {"v": v, "t": t, "ids": ids, **cols}
+    if drop:
+        obj.pop(drop)
+    # JSON has no NaN/inf: encode them as 1e999 (out of range) or a string, as a hostile sender might.
+    raw = json.dumps(obj).replace("NaN", '"NaN"').replace("-Infinity", "-1e999").replace("Infinity", "1e999").encode()
+    try:
+        ref = wire.decode(raw, wire.StateBatch)
+    except wire.WireError as exc:
+        with pytest.raises(wire.WireError) as got:
+            wire.decode_state_batch(raw)
+        assert (got.value.reason, got.value.detail) == (exc.reason, exc.detail)
+        return
+    c = wire.decode_state_batch(raw)
+    assert c.t == ref.t and c.ids.tolist() == ref.ids and c.ids.dtype == np.int64
+    for name in ("x", "y", "z", "vx", "vy", "vz"):
+        assert getattr(c, name).tolist() == getattr(ref, name) and getattr(c, name).dtype == np.float64
+
+
+def test_decode_state_batch_on_built_non_finite_values():
+    """Payloads built in code (not JSON) may hold NaN: msgspec encodes it as null, both paths reject it alike."""
+    for bad in (math.nan, math.inf):
+        raw = msgspec.json.encode({"t": 1.0, "ids": [1], "x": [0.0], "y": [bad], "z": [0.0], "vx": [0.0],
+                                   "vy": [0.0], "vz": [0.0]})
+        with pytest.raises(wire.WireError) as a:
+            wire.decode(raw, wire.StateBatch)
+        with pytest.raises(wire.WireError) as b:
+            wire.decode_state_batch(raw)
+        assert (a.value.reason, a.value.detail) == (b.value.reason, b.value.detail)
+
+
+@settings(max_examples=300, deadline=None)
+@given(n=st.integers(0, 6), data=st.data())
+def test_encode_setpoint_batch_matches_the_struct_encode(n, data):
+    """wire.encode_setpoint_batch gives the bytes of encode(SetpointBatch(...)), or the same ValueError."""
+    col = st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64), st.floats(-2.0, 2.0)),
+                   min_size=n, max_size=n)
+    vx, vy, age = data.draw(col), data.draw(col), data.draw(col)
+    if data.draw(st.booleans()) and n:
+        vy = vy[:-1]  # a length mismatch
+    branch = data.draw(st.lists(st.integers(0, 2), min_size=n, max_size=n))
+    t = data.draw(st.floats(0, 2e9))
+    try:
+        ref = wire.encode(wire.SetpointBatch(t=t, ids=list(range(n)), vx=vx, vy=vy, branch=branch, input_age_s=age))
+    except ValueError as exc:
+        with pytest.raises(ValueError) as got:
+            wire.encode_setpoint_batch(t, np.arange(n), np.array(vx), np.array(vy), np.array(branch, dtype=np.int8),
+                                       np.array(age))
+        assert str(got.value) == str(exc)
+        return
+    assert wire.encode_setpoint_batch(t, np.arange(n), np.array(vx), np.array(vy), np.array(branch, dtype=np.int8),
+                                      np.array(age)) == ref
