@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from sitl.mavcodec import _crc16, frame, msg_type  # noqa: E402
+from sitl.cli import READY_PREFIX  # noqa: E402
 from sitl.testing import free_udp_base  # noqa: E402
 
 SCENARIO = """
@@ -85,6 +86,7 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
             os.sched_setaffinity(0, {1})
         ep = select.epoll()
         try:
+            _wait_ready(proc, Path(tmp) / "sitl.out")
             for i, s in enumerate(socks):
                 ep.register(s.fileno(), select.EPOLLIN)
             r = _measure(n, proc, socks, ep, seconds, warmup)
@@ -105,6 +107,17 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
                 s.close()
             if pinned:
                 os.sched_setaffinity(0, set(range(ncpu)))
+
+
+def _wait_ready(proc: subprocess.Popen, out: Path, timeout_s: float = 120.0) -> None:
+    """Until the stand-in prints its ready line (a loaded machine can take seconds to import)."""
+    deadline = time.monotonic() + timeout_s
+    while READY_PREFIX not in out.read_text():
+        if proc.poll() is not None:
+            raise RuntimeError(f"stand-in exited with {proc.returncode}: {out.read_text()[-2000:]}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"stand-in not ready after {timeout_s:.0f} s")
+        time.sleep(0.05)
 
 
 def _measure(n, proc, socks, ep, seconds, warmup) -> dict:

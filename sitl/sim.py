@@ -32,6 +32,7 @@ import struct
 import sys
 import time
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 from typing import Callable
 
@@ -81,6 +82,8 @@ for _mid, _fields in ((33, ("time_boot_ms", "lat", "lon", "alt", "relative_alt",
     assert MT[_mid].fields == _fields, (_mid, MT[_mid].fields)  # the hot paths below pack in this order
 MT_SPT = msg_type(84)
 _SPT_EXTRA = MT_SPT.extra_byte
+_SPT_SIZE = MT_SPT.layout.size
+_SPT_UNPACK = MT_SPT.layout.unpack
 assert MT_SPT.fields[:16] == ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate",
                               "type_mask", "target_system", "target_component", "coordinate_frame")
 MT_CMD_LONG = msg_type(76)
@@ -887,7 +890,10 @@ class Simulator:
 
     def _setpoint(self, i: int, payload: bytes) -> None:
         """Check one SET_POSITION_TARGET_LOCAL_NED; an accepted one waits in _sp_pending for the tick."""
-        (_, x, y, z, vx, vy, vz, _afx, _afy, _afz, yaw, yaw_rate, mask, tsys, tcomp, frame_) = MT_SPT.unpack(payload)[:16]
+        size = len(payload)
+        if size != _SPT_SIZE:  # zero-trimmed (MAVLink 2): the missing bytes are zeros
+            payload = payload[:_SPT_SIZE] if size > _SPT_SIZE else payload + bytes(_SPT_SIZE - size)
+        (_, x, y, z, vx, vy, vz, _afx, _afy, _afz, yaw, yaw_rate, mask, tsys, tcomp, frame_) = _SPT_UNPACK(payload)
         if tsys != 0 and tsys != self.sysids[i]:
             self.stats["ignored_other_sysid"] += 1
             return
@@ -927,7 +933,7 @@ class Simulator:
                 vx, vy, vz, has_vel = prev[2], prev[3], prev[4], True
             if not has_pos and prev[11]:
                 x, y, z, has_pos = prev[5], prev[6], prev[7], True
-        pend[i] = (kind, frame_ == 8, vx, vy, vz, x, y, z, yaw, yaw_rate, has_vel, has_pos)
+        pend[i] = (kind, 1.0 if frame_ == 8 else 0.0, vx, vy, vz, x, y, z, yaw, yaw_rate, has_vel, has_pos)
 
     def _apply_setpoints(self) -> None:
         """Write the setpoints accepted since the last call into the fleet's arrays, in one step."""
@@ -937,7 +943,7 @@ class Simulator:
         self._sp_pending = {}
         f = self.fleet
         idx = np.fromiter(pend, dtype=np.int64, count=len(pend))
-        a = np.array(list(pend.values()), dtype=np.float64)
+        a = np.fromiter(chain.from_iterable(pend.values()), dtype=np.float64, count=12 * len(pend)).reshape(-1, 12)
         f.sp_kind[idx] = a[:, 0]
         f.sp_body[idx] = a[:, 1] != 0
         hv, hp = a[:, 10] != 0, a[:, 11] != 0
