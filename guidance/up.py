@@ -356,7 +356,12 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threading.Event,
                args: argparse.Namespace) -> str | None:
-    """Watch the run until the scenario ends, a part dies, bring-up times out, or a signal."""
+    """Watch the run until the scenario ends, a part dies, bring-up times out, or a signal.
+
+    Returns the failure, or None. On a terminal the status is one live line (rich); the
+    parts' own output goes to their log files, so nothing else writes to the terminal
+    while it is shown.
+    """
     live = None
     if not args.no_status and sys.stderr.isatty():
         from rich.console import Console
@@ -367,6 +372,7 @@ def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threa
     started = time.monotonic()
     last_line = 0.0
     speed_up = args.speed_up or sc.sitl.speed_up
+    failure: str | None = None
     try:
         while not stop.wait(0.25):
             view.update_extrema()
@@ -376,19 +382,25 @@ def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threa
             elif now - last_line >= 5.0:
                 log.info("%s", view.line())
                 last_line = now
-            for p in parts.values():
-                if p.returncode is not None:
-                    return f"{p.name} exited unexpectedly (exit {p.returncode})"
+            dead = [p for p in parts.values() if p.returncode is not None]
+            if dead:
+                failure = f"{dead[0].name} exited unexpectedly (exit {dead[0].returncode})"
+                break
             if not view.world_started and now - started > args.bringup_timeout:
-                return (f"the vehicles were not all flying after {args.bringup_timeout:.0f} s "
-                        f"(phases: {dict(Counter(view.phases.values()))})")
+                failure = (f"the vehicles were not all flying after {args.bringup_timeout:.0f} s "
+                           f"(phases: {dict(Counter(view.phases.values()))})")
+                break
             if view.world_started and not view.world_running:
-                log.info("scenario finished at t = %.2f s", view.world_st)
-                return None
+                break
             if view.world_started and now - started > args.bringup_timeout + sc.run.duration_s / speed_up + 30:
-                return "the scenario clock did not finish in time"
-        return None  # interrupted: stop in order all the same
+                failure = "the scenario clock did not finish in time"
+                break
     finally:
         if live is not None:
             live.update(view.line())
             live.stop()
+    if stop.is_set():
+        log.info("interrupted at t = %.2f s: stopping the stack in order", view.world_st)
+    elif failure is None:
+        log.info("scenario finished at t = %.2f s; stopping the stack (the vehicles land)", view.world_st)
+    return failure
