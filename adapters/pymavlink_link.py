@@ -11,11 +11,13 @@ from __future__ import annotations
 import logging
 import math
 import os
+import struct
 import time
 
 os.environ.setdefault("MAVLINK20", "1")  # signing and PX4 need MAVLink 2; set before pymavlink loads a dialect
 
 from pymavlink import mavutil  # noqa: E402
+from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 from adapters.link import Link, Pending  # noqa: E402
 from adapters.urls import LinkUrl  # noqa: E402
@@ -34,6 +36,36 @@ AP_GUIDED, AP_LOITER = 4, 5
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 NAN = math.nan
+
+# ---- fast paths for unsigned MAVLink 2 (the per-packet hot spots; pymavlink elsewhere)
+# Out: SET_POSITION_TARGET_LOCAL_NED packed here, the bytes pymavlink's encode + pack give
+# (tests/adapters/test_pymavlink_link.py compares them), in ~3 us instead of ~20.
+_SPT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_SPT_CRC_EXTRA = mavlink.MAVLink_set_position_target_local_ned_message.crc_extra
+_SPT_PAYLOAD = struct.Struct("<I11fHBBB")
+_HDR2 = struct.Struct("<BBBBBBBHB")
+# In: datagrams are walked packet by packet; only the messages _handle acts on are decoded
+# (GLOBAL_POSITION_INT directly, the rare rest by pymavlink); the stand-in or PX4 sends
+# about 3 times as many it ignores (LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS, ...).
+_GPI_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+_GPI_CRC_EXTRA = mavlink.MAVLink_global_position_int_message.crc_extra
+_GPI = struct.Struct("<IiiiihhhH")
+_WANTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
+                     mavlink.MAVLINK_MSG_ID_PARAM_VALUE, mavlink.MAVLINK_MSG_ID_HOME_POSITION})
+try:  # what pymavlink uses when it is installed (it is a dependency here)
+    import fastcrc as _fastcrc
+
+    _mcrf4xx = _fastcrc.crc16.mcrf4xx
+except ImportError:  # pragma: no cover
+    _mcrf4xx = None
+
+
+def _crc(data: bytes, extra: int) -> int:
+    if _mcrf4xx is not None:
+        return _mcrf4xx(bytes((extra,)), _mcrf4xx(data, 0xFFFF))
+    c = x25crc(data)
+    c.accumulate(bytes((extra,)))
+    return c.crc
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -69,6 +101,8 @@ class PymavlinkLink(Link):
         self._boot = time.monotonic()
         self._compid = 1
         self._base_mode = 0
+        self._fast_out = self._fast_in = False
+        self.skipped = 0  # packets not decoded (messages the bridge does not act on)
 
     # ------------------------------------------------------------------ lifetime
     def open(self) -> None:
@@ -81,6 +115,9 @@ class PymavlinkLink(Link):
         if self.signing_key:
             # Outgoing messages are signed; incoming ones must carry a valid signature.
             self.conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        # The fast paths: unsigned MAVLink 2 only; reading datagrams ourselves needs UDP.
+        self._fast_out = not self.signing_key and float(mavutil.mavlink.WIRE_PROTOCOL_VERSION) == 2.0
+        self._fast_in = self._fast_out and isinstance(self.conn, mavutil.mavudp)
         self.is_open = True
 
     def close(self) -> None:
@@ -105,6 +142,9 @@ class PymavlinkLink(Link):
     def pump(self) -> None:
         if self.conn is None:
             return
+        if self._fast_in:
+            self._pump_udp()
+            return
         for _ in range(1000):  # bounded: one call drains at most this many messages
             try:
                 msg = self.conn.recv_msg()
@@ -114,6 +154,83 @@ class PymavlinkLink(Link):
             if msg is None:
                 return
             self._handle(msg)
+
+    def _pump_udp(self) -> None:
+        """Read datagrams off the UDP socket and decode only what ``_handle`` acts on (bounded)."""
+        conn = self.conn
+        sock, mav = conn.port, conn.mav
+        wanted, skipped = _WANTED, 0
+        for _ in range(1000):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # e.g. ECONNREFUSED on udpout before the peer listens
+                log.debug("%s: read failed: %s", self.url, exc)
+                break
+            if conn.udp_server:  # what mavudp.recv does: the address our writes go to
+                if addr not in conn.clients:
+                    conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+            i, n = 0, len(data)
+            while i < n:
+                if data[i] != 0xFD or n - i < 12:  # MAVLink 1, or not a packet start: pymavlink's parser
+                    self._parse_rest(data[i:])
+                    break
+                plen = data[i + 1]
+                end = i + 12 + plen + (13 if data[i + 2] & 1 else 0)
+                if end > n:
+                    self._parse_rest(data[i:])
+                    break
+                msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+                if msgid == _GPI_ID:
+                    self._gpi_packet(data, i, plen)
+                elif msgid in wanted:
+                    self._parse_rest(data[i:end])
+                else:
+                    skipped += 1
+                i = end
+        self.skipped += skipped
+
+    def _parse_rest(self, chunk: bytes) -> None:
+        mav = self.conn.mav
+        msg = mav.parse_char(chunk)
+        for _ in range(64):  # bounded: the messages left in pymavlink's buffer
+            if msg is None:
+                return
+            self.conn.post_message(msg)
+            self._handle(msg)
+            msg = mav.parse_char(b"")
+
+    def _gpi_packet(self, data: bytes, i: int, plen: int) -> None:
+        """GLOBAL_POSITION_INT at data[i:], checked (CRC) and unpacked without a pymavlink object."""
+        body_end = i + 10 + plen
+        if int.from_bytes(data[body_end:body_end + 2], "little") != _crc(data[i + 1:body_end], _GPI_CRC_EXTRA):
+            self.telem.rejected += 1  # what pymavlink reports as BAD_DATA
+            return
+        src = data[i + 5]
+        t = self.telem
+        if t.sysid == 0 or src != t.sysid:
+            return
+        payload = data[i + 10:body_end]
+        if plen < _GPI.size:
+            payload = payload + bytes(_GPI.size - plen)  # MAVLink 2 trims trailing zeros
+        self._position(*_GPI.unpack_from(payload))
+
+    def _position(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int, vx: int, vy: int, vz: int,
+                  hdg: int = 0) -> None:
+        t = self.telem
+        if 0 <= time_boot_ms + 2000 < t.time_boot_ms:
+            t.reboots += 1
+            log.warning("%s: time_boot_ms went back from %d to %d: vehicle rebooted", self.url, t.time_boot_ms, time_boot_ms)
+        t.time_boot_ms = time_boot_ms
+        t.pos_rx, t.pos_rx_wall = time.monotonic(), time.time()
+        t.pos_count += 1
+        t.lat_deg, t.lon_deg = lat * 1e-7, lon * 1e-7
+        t.alt_amsl_m, t.rel_alt_m = alt * 1e-3, relative_alt * 1e-3
+        t.vn, t.ve, t.vd = vx * 1e-2, vy * 1e-2, vz * 1e-2
+        if self.on_position:
+            self.on_position(t)
 
     def _handle(self, msg) -> None:
         kind = msg.get_type()
@@ -147,17 +264,7 @@ class PymavlinkLink(Link):
         if t.sysid == 0 or src != t.sysid:
             return
         if kind == "GLOBAL_POSITION_INT":
-            if 0 <= msg.time_boot_ms + 2000 < t.time_boot_ms:
-                t.reboots += 1
-                log.warning("%s: time_boot_ms went back from %d to %d: vehicle rebooted", self.url, t.time_boot_ms, msg.time_boot_ms)
-            t.time_boot_ms = msg.time_boot_ms
-            t.pos_rx, t.pos_rx_wall = time.monotonic(), time.time()
-            t.pos_count += 1
-            t.lat_deg, t.lon_deg = msg.lat * 1e-7, msg.lon * 1e-7
-            t.alt_amsl_m, t.rel_alt_m = msg.alt * 1e-3, msg.relative_alt * 1e-3
-            t.vn, t.ve, t.vd = msg.vx * 1e-2, msg.vy * 1e-2, msg.vz * 1e-2
-            if self.on_position:
-                self.on_position(t)
+            self._position(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz)
         elif kind == "COMMAND_ACK":
             cmd = self._cmds.get(msg.command)
             if cmd is None:
@@ -293,6 +400,31 @@ class PymavlinkLink(Link):
         if self.conn is None or self.telem.sysid == 0:
             return
         boot_ms = int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
-        self._send(self.conn.mav.set_position_target_local_ned_send, boot_ms, self.telem.sysid, self._compid,
-                   FRAME_LOCAL_NED, TYPE_MASK_VELOCITY, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
+        if self._fast_out:
+            self._send(self._write, self.velocity_packet(boot_ms, vn, ve, vd))
+        else:
+            self._send(self.conn.mav.set_position_target_local_ned_send, boot_ms, self.telem.sysid, self._compid,
+                       FRAME_LOCAL_NED, TYPE_MASK_VELOCITY, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
         self.setpoints_sent += 1
+
+    def velocity_packet(self, boot_ms: int, vn: float, ve: float, vd: float) -> bytes:
+        """The unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED pymavlink would pack now (same seq, ids, bytes)."""
+        mav = self.conn.mav
+        payload = _SPT_PAYLOAD.pack(boot_ms, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0, TYPE_MASK_VELOCITY,
+                                    self.telem.sysid, self._compid, FRAME_LOCAL_NED)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:  # as pymavlink: MAVLink 2 trims trailing zeros
+            plen -= 1
+        if plen != len(payload):
+            payload = payload[:plen]
+        head = _HDR2.pack(0xFD, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
+        body = head[1:] + payload
+        return head[:1] + body + _crc(body, _SPT_CRC_EXTRA).to_bytes(2, "little")
+
+    def _write(self, buf: bytes) -> None:
+        """What ``MAVLink.send`` does after packing: write, then the sequence and the counters."""
+        mav = self.conn.mav
+        self.conn.write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)

@@ -149,14 +149,14 @@ def cpu_seconds(pid: int) -> float:
 
 # ----------------------------------------------------------------------------- the daemon child
 def daemon_child(argv: list[str]) -> int:
-    """``--daemon-child SCENARIO ENDPOINT OUT.npz``: the real daemon, recording its ticks."""
+    """``--daemon-child SCENARIO ENDPOINT OUT.npz PUBLISH``: the real daemon, recording its ticks."""
     import zenoh
 
     from guidance.daemon import GuidanceDaemon
     from guidance.scenario import load_scenario
     from guidance.zenoh_session import build_config
 
-    path, endpoint, out = argv
+    path, endpoint, out, publish = argv
     scenario = load_scenario(path)
     stop = threading.Event()
     recording = threading.Event()
@@ -182,7 +182,7 @@ def daemon_child(argv: list[str]) -> int:
             return r
 
     with zenoh.open(build_config("client", [endpoint], [])) as session:
-        d = RecordingDaemon(scenario, session, metrics_period_s=1.0)
+        d = RecordingDaemon(scenario, session, metrics_period_s=1.0, publish=publish)
         d.start()
         try:
             d.run(stop)
@@ -345,7 +345,7 @@ def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
-def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path) -> dict:
+def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path, publish: str = "keys") -> dict:
     import zenoh
 
     from adapters.geo import NedRotation
@@ -355,6 +355,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     from guidance.zenoh_session import build_config, free_tcp_port
 
     py = sys.executable
+    work.mkdir(parents=True, exist_ok=True)
     port_base = port_block(n)
     side = int(np.ceil(np.sqrt(n)))
     path = work / f"bench-pipeline-{n}.toml"
@@ -369,7 +370,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     procs: list[Proc] = []
     phases: dict[int, str] = {}
     metrics: dict[str, dict] = {}
-    result: dict = {"n": n}
+    result: dict = {"n": n, "publish": publish}
 
     def on_status(s) -> None:  # noqa: ANN001
         st = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
@@ -395,7 +396,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
         procs.append(sitl)
         if not sitl.wait_for("sitl: ready", 120):
             raise RuntimeError("stand-in did not start:\n" + sitl.text()[-2000:])
-        daemon = Proc("daemon", [py, str(Path(__file__).resolve()), "--daemon-child", str(path), ep, rec_path],
+        daemon = Proc("daemon", [py, str(Path(__file__).resolve()), "--daemon-child", str(path), ep, rec_path, publish],
                       work / f"daemon-{n}.log")
         procs.append(daemon)
         t_bridge = time.monotonic()
@@ -495,13 +496,13 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
 
 def table(results: list[dict]) -> str:
-    head = ("N", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
+    head = ("N", "setpoints", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
             "since bridge med/p99 ms", "telem period ms", "sp Hz at vehicle",
             "CPU % router/sitl/bridge/daemon")
     rows = [head]
     for r in results:
         c = r["cpu_pct"]
-        rows.append((str(r["n"]), f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
+        rows.append((str(r["n"]), r.get("publish", "keys"), f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
                      f"{r['latency_after_tick_end_ms']['median']:.2f} / {r['latency_after_tick_end_ms']['p99']:.2f}",
                      f"{r['daemon_tick_ms']['median']:.2f} / {r['daemon_tick_ms']['p99']:.2f}",
                      f"{r['delivered_pct']:.1f}", f"{r['state_age_ms']['median']:.1f} / {r['state_age_ms']['p99']:.1f}",
@@ -522,6 +523,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=5.0, help="measured steady state per N (default 5 s)")
     ap.add_argument("--settle", type=float, default=2.0, help="wait after all flying before measuring (default 2 s)")
     ap.add_argument("--bringup-timeout", type=float, default=300.0, help="give up if not all flying by then (s)")
+    ap.add_argument("--publish", choices=["keys", "batch"], nargs="+", default=["keys"],
+                    help="the daemon's setpoints: per-UAV keys (setpoint/{id}) and/or one SetpointBatch per tick "
+                         "(setpoints/{shard}); each value is a run per N (default keys)")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
     args = ap.parse_args()
@@ -529,13 +533,14 @@ def main() -> int:
     results = []
     try:
         for n in args.n:
-            print(f"N={n}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
-            r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work)
-            results.append(r)
-            print(json.dumps(r, indent=None, default=float), flush=True)
-            for f in work.glob(f"*-{n}.tlog"):
-                if not args.keep:
-                    f.unlink()
+            for publish in args.publish:
+                print(f"N={n}, setpoints as {publish}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
+                r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish)
+                results.append(r)
+                print(json.dumps(r, indent=None, default=float), flush=True)
+                for f in (work / f"{n}-{publish}").glob("*.tlog"):
+                    if not args.keep:
+                        f.unlink()
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)

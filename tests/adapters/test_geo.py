@@ -68,3 +68,28 @@ def test_ned_rotation_between_tangent_planes():
     assert np.linalg.norm(out) == pytest.approx(2.0, abs=1e-12)  # a rotation keeps speeds
     assert not np.allclose(out, v, atol=1e-4)  # and does rotate (north at the origin is not north 10 km east)
     assert r.to_swarm(*out) == pytest.approx(tuple(v), abs=1e-12)
+
+
+def test_global_to_swarm_equals_pymap3d_over_a_wide_spread():
+    """The scalar fast path is pymap3d's geodetic2ned, to 1e-6 m, near and 50 km away, both hemispheres."""
+    from guidance.frames import geodetic_to_swarm
+
+    rng = np.random.default_rng(7)
+    for lat0, lon0, alt0 in ((47.397742, 8.545594, 488.0), (-33.9, 151.2, 0.0), (0.0, -179.9, 1200.0), (78.2, 15.6, 10.0)):
+        origin = GeoOrigin(lat0, lon0, alt0)
+        lat = lat0 + rng.uniform(-0.5, 0.5, 200)
+        lon = lon0 + rng.uniform(-0.5, 0.5, 200)
+        alt = alt0 + rng.uniform(-100.0, 500.0, 200)
+        ref = geodetic_to_swarm(lat, lon, alt, origin)
+        got = np.array([global_to_swarm(float(a), float(b), float(c), origin) for a, b, c in zip(lat, lon, alt)])
+        assert np.abs(got - ref).max() < 1e-6
+        assert all(isinstance(x, float) for x in global_to_swarm(float(lat[0]), float(lon[0]), float(alt[0]), origin))
+
+
+def test_rotation_scalar_paths_equal_the_matrix():
+    origin = GeoOrigin(47.397742, 8.545594, 488.0)
+    r = NedRotation(origin, 47.9, 9.1)
+    rng = np.random.default_rng(3)
+    for v in rng.uniform(-12, 12, (50, 3)):
+        assert np.allclose(r.to_vehicle(*v), r.m @ v, rtol=0, atol=1e-12)
+        assert np.allclose(r.to_swarm(*v), r.m.T @ v, rtol=0, atol=1e-12)

@@ -186,3 +186,76 @@ def test_signing_both_directions():
         for c in (unsigned, signed, wrong):
             c.close()
         link.close()
+
+
+def test_fast_velocity_packet_is_pymavlink_bytes(pair):
+    """The directly packed setpoint equals pymavlink's encode + pack at the same seq, for many values."""
+    link, peer = pair
+    px4_heartbeat(peer)
+    assert poll(link, lambda: link.telem.sysid == 3)
+    assert link._fast_out and link._fast_in
+    mav = link.conn.mav
+    import random
+
+    rnd = random.Random(5)
+    for k in range(300):
+        mav.seq = rnd.randrange(256)
+        vn, ve, vd = (rnd.uniform(-12, 12) for _ in range(3))
+        if k % 50 == 0:
+            vn = ve = vd = 0.0
+        boot = rnd.randrange(2**32)
+        ours = link.velocity_packet(boot, vn, ve, vd)
+        ref = mav.set_position_target_local_ned_encode(boot, 3, link._compid, mavlink.MAV_FRAME_LOCAL_NED,
+                                                       TYPE_MASK_VELOCITY, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0).pack(mav)
+        assert ours == ref
+    # sending advances the sequence like MAVLink.send, and the peer parses what arrives
+    mav.seq = 254
+    for _ in range(3):
+        link.send_velocity(1.5, -2.0, 0.25)
+    assert mav.seq == 1
+    seqs = []
+    for _ in range(3):
+        m = recv(peer, "SET_POSITION_TARGET_LOCAL_NED")
+        assert m is not None and (m.vx, m.vy, m.vz) == pytest.approx((1.5, -2.0, 0.25))
+        seqs.append(m.get_seq())
+    assert seqs == [254, 255, 0]
+
+
+def test_bundled_datagram_decodes_only_what_the_bridge_uses(pair):
+    """Several packets in one datagram (as PX4 and the stand-in send them): each is seen, the ignored ones skipped,
+    and a corrupted GLOBAL_POSITION_INT counted as rejected."""
+    link, peer = pair
+    px4_heartbeat(peer, armed=True)
+    assert poll(link, lambda: link.telem.sysid == 3)
+    vm = peer.mav
+
+    def pk(msg):
+        return msg.pack(vm)
+
+    gpi = vm.global_position_int_encode(1234, 473977420, 85455940, 498000, 10000, 120, -340, 5, 0)
+    att = vm.attitude_encode(1234, 0.1, 0.2, 0.3, 0, 0, 0)
+    lpn = vm.local_position_ned_encode(1234, 1, 2, 3, 4, 5, 6)
+    home = vm.home_position_encode(473977000, 85455000, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+    datagram = pk(att) + pk(gpi) + pk(lpn) + pk(home)
+    seen = []
+    link.on_position = lambda t: seen.append((t.time_boot_ms, t.lat_deg, t.lon_deg, t.alt_amsl_m, t.rel_alt_m, t.vn, t.ve, t.vd))
+    peer.port.sendto(datagram, peer.destination_addr)
+    assert poll(link, lambda: link.telem.home is not None)
+    assert len(seen) == 1 and seen[0] == pytest.approx((1234, 47.397742, 8.545594, 498.0, 10.0, 1.2, -3.4, 0.05))
+    assert link.telem.home == pytest.approx((47.3977, 8.5455, 488.0))
+    assert link.skipped >= 2
+    # zero-trimmed payload (velocities and hdg 0): still decoded
+    gpi0 = vm.global_position_int_encode(1300, 473977420, 85455940, 498000, 10000, 0, 0, 0, 0)
+    peer.port.sendto(pk(gpi0), peer.destination_addr)
+    assert poll(link, lambda: len(seen) == 2)
+    assert seen[1][0] == 1300 and seen[1][5:] == (0.0, 0.0, 0.0)
+    # a flipped payload bit: CRC fails, rejected, telemetry unchanged
+    bad = bytearray(pk(vm.global_position_int_encode(1400, 1, 2, 3, 4, 5, 6, 7, 0)))
+    bad[12] ^= 0x10
+    before = link.telem.rejected
+    peer.port.sendto(bytes(bad), peer.destination_addr)
+    assert poll(link, lambda: link.telem.rejected > before)
+    assert len(seen) == 2 and link.telem.time_boot_ms == 1300
+    # the link still answers the peer (its address was learnt from the datagrams)
+    link.send_velocity(0.5, 0.0, 0.0)
+    assert recv(peer, "SET_POSITION_TARGET_LOCAL_NED") is not None
