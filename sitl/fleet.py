@@ -38,6 +38,10 @@ IN_AIR_ALT_M = 0.05
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 SP_NONE, SP_VEL, SP_POS, SP_POSVEL = 0, 1, 2, 3
 
+# Modes as plain ints for the array code (an IntEnum member lookup costs about a microsecond).
+_IDLE, _HOLD, _TAKEOFF, _EXTERNAL, _LAND, _RTL = (int(m) for m in (Mode.IDLE, Mode.HOLD, Mode.TAKEOFF, Mode.EXTERNAL,
+                                                                    Mode.LAND, Mode.RTL))
+
 # Per-vehicle parameters the kinematics uses, SI units.
 PARAM_KEYS = ("takeoff_alt", "setpoint_timeout", "disarm_land", "disarm_preflight", "speed_max", "accel_max",
               "climb_rate", "land_speed")
@@ -104,8 +108,8 @@ class Fleet:
         """MAV_LANDED_STATE per vehicle."""
         air = self.in_air()
         st = np.where(air, LANDED_IN_AIR, LANDED_ON_GROUND)
-        st = np.where((self.mode == Mode.TAKEOFF) & self.armed, LANDED_TAKEOFF, st)
-        st = np.where((self.mode == Mode.LAND) & air, LANDED_LANDING, st)
+        st = np.where((self.mode == _TAKEOFF) & self.armed, LANDED_TAKEOFF, st)
+        st = np.where((self.mode == _LAND) & air, LANDED_LANDING, st)
         return st.astype(np.int8)
 
     # ------------------------------------------------------------------ the tick
@@ -117,10 +121,10 @@ class Fleet:
 
         # Setpoint loss: PX4 leaves OFFBOARD for Hold after COM_OF_LOSS_T; ArduPilot stops a
         # velocity command after GUID_TIMEOUT and holds where it is (still GUIDED).
-        stale = (mode == Mode.EXTERNAL) & (now - self.sp_time > p["setpoint_timeout"])
+        stale = (mode == _EXTERNAL) & (now - self.sp_time > p["setpoint_timeout"])
         px4_lost = np.flatnonzero(stale & (self.flavour == 0))
         if px4_lost.size:
-            mode[px4_lost] = Mode.HOLD
+            mode[px4_lost] = _HOLD
             self.mode_code[px4_lost] = 0
             self.hold_pos[px4_lost] = pos[px4_lost]
             events["offboard_lost"] = px4_lost
@@ -132,10 +136,10 @@ class Fleet:
 
         # Desired velocity u by behaviour.  Position loop: u = Kp (p* - p).
         target = self.hold_pos.copy()
-        ext = mode == Mode.EXTERNAL
+        ext = mode == _EXTERNAL
         use_pos = ext & ((self.sp_kind == SP_POS) | (self.sp_kind == SP_POSVEL))
         target[use_pos] = self.sp_pos[use_pos]
-        rtl = mode == Mode.RTL
+        rtl = mode == _RTL
         target[rtl, :2] = self.home[rtl, :2]
         target[rtl, 2] = self.hold_pos[rtl, 2]
         u = KP_POS * (target - pos)
@@ -149,16 +153,16 @@ class Fleet:
                 v_sp[body, 0] = c[body] * self.sp_vel[body, 0] - s[body] * self.sp_vel[body, 1]
                 v_sp[body, 1] = s[body] * self.sp_vel[body, 0] + c[body] * self.sp_vel[body, 1]
             u = np.where(ff[:, None], np.where((self.sp_kind == SP_VEL)[:, None], v_sp, u + v_sp), u)
-        tko = mode == Mode.TAKEOFF
+        tko = mode == _TAKEOFF
         u[tko, 2] = KP_ALT * (self.takeoff_z[tko] - pos[tko, 2])
-        land = mode == Mode.LAND
+        land = mode == _LAND
         u[land, 2] = p["land_speed"][land]
         # Limits: horizontal speed, climb and descent rates.
         u_xy = np.hypot(u[:, 0], u[:, 1])
         cap = np.where(u_xy > p["speed_max"], p["speed_max"] / np.maximum(u_xy, 1e-12), 1.0)
         u[:, 0] *= cap
         u[:, 1] *= cap
-        np.clip(u[:, 2], -p["climb_rate"], p["climb_rate"], out=u[:, 2])
+        u[:, 2] = np.minimum(np.maximum(u[:, 2], -p["climb_rate"]), p["climb_rate"])  # np.clip, without its overhead
         u[~armed] = 0.0
 
         # dot{v} = (u - v) / tau, |dot{v}_xy| <= a_max, |dot{v}_z| <= a_max
@@ -168,7 +172,7 @@ class Fleet:
         scale = np.where(dv_xy > lim, lim / np.maximum(dv_xy, 1e-12), 1.0)
         dv[:, 0] *= scale
         dv[:, 1] *= scale
-        np.clip(dv[:, 2], -lim, lim, out=dv[:, 2])
+        dv[:, 2] = np.minimum(np.maximum(dv[:, 2], -lim), lim)
         vel += dv
         v_xy = np.hypot(vel[:, 0], vel[:, 1])
         cap = np.where(v_xy > p["speed_max"], p["speed_max"] / np.maximum(v_xy, 1e-12), 1.0)
@@ -190,7 +194,7 @@ class Fleet:
         has_yaw = ext & np.isfinite(self.sp_yaw)
         if has_yaw.any():
             err = (self.sp_yaw - self.yaw + np.pi) % (2 * np.pi) - np.pi
-            self.yaw = np.where(has_yaw, self.yaw + np.clip(err, -YAW_RATE_MAX * dt, YAW_RATE_MAX * dt), self.yaw)
+            self.yaw = np.where(has_yaw, self.yaw + np.minimum(np.maximum(err, -YAW_RATE_MAX * dt), YAW_RATE_MAX * dt), self.yaw)
         has_rate = ext & np.isfinite(self.sp_yaw_rate)
         if has_rate.any():
             self.yaw = np.where(has_rate, self.yaw + self.sp_yaw_rate * dt, self.yaw)
@@ -202,9 +206,9 @@ class Fleet:
             idx = np.flatnonzero(done)
             px4 = idx[self.flavour[idx] == 0]
             ap = idx[self.flavour[idx] == 1]
-            mode[px4] = Mode.HOLD  # PX4: AUTO.TAKEOFF -> AUTO.LOITER
+            mode[px4] = _HOLD  # PX4: AUTO.TAKEOFF -> AUTO.LOITER
             self.hold_pos[px4] = pos[px4]
-            mode[ap] = Mode.EXTERNAL  # ArduPilot: stays GUIDED, holding the reached point
+            mode[ap] = _EXTERNAL  # ArduPilot: stays GUIDED, holding the reached point
             self.sp_kind[ap] = SP_POS
             self.sp_pos[ap] = pos[ap]
             self.sp_time[ap] = now
@@ -212,7 +216,7 @@ class Fleet:
         arrived = rtl & (np.hypot(pos[:, 0] - self.home[:, 0], pos[:, 1] - self.home[:, 1]) < RTL_ARRIVED_M)
         if arrived.any():
             idx = np.flatnonzero(arrived)
-            mode[idx] = Mode.LAND
+            mode[idx] = _LAND
             self.hold_pos[idx] = pos[idx]
         touchdown = ground & armed & ((self.landed_state_prev == LANDED_IN_AIR) | (self.landed_state_prev == LANDED_LANDING))
         if touchdown.any():
@@ -228,7 +232,7 @@ class Fleet:
             armed[idx] = False
             vel[idx] = 0.0
             px4 = idx[self.flavour[idx] == 0]
-            mode[px4] = Mode.IDLE
+            mode[px4] = _IDLE
             events["auto_disarm"] = idx
         self.landed_state_prev = self.landed_state()
         return events

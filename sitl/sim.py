@@ -109,6 +109,7 @@ ACCEPTED_MASKS = {  # (frame, mask & 0x3FF) -> setpoint kind; everything else is
 
 _HDR = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after the start byte: len incompat compat seq sysid compid msgid
 MAX_DATAGRAM = 1400  # bytes of packets bundled into one UDP datagram (below an Ethernet MTU)
+_EXTERNAL = int(Mode.EXTERNAL)
 _EXT_PAYLOAD = {ls: MT[245].pack_kw(vtol_state=0, landed_state=ls) for ls in range(5)}
 
 
@@ -429,11 +430,9 @@ class Simulator:
             timeout = next_tick - now
             if self._delayed:
                 timeout = min(timeout, self._delayed[0][0] - now)
-            fds = self._fds
-            on_readable = self._on_readable
-            for fd, _ in sel.poll(max(timeout, 0.0)):
-                sock, data = fds[fd]
-                on_readable(sock, data)
+            events = sel.poll(max(timeout, 0.0))
+            if events:
+                self._on_events(events)
             if self._delayed:
                 self._flush_delayed(time.monotonic())
             if self._odirty:
@@ -678,7 +677,7 @@ class Simulator:
 
     def _send_stream(self, s: int, idx: np.ndarray, now: float) -> None:
         f = self.fleet
-        boot_ms = ((now - self.boot_time[idx]) * 1000.0).astype(np.int64).clip(0, 2**32 - 1)
+        boot_ms = np.minimum(np.maximum(((now - self.boot_time[idx]) * 1000.0).astype(np.int64), 0), 2**32 - 1)
         if s in (S_GPI, S_LPN):
             ok = ~(self.gps_lost_until[idx] > now)  # no position without GPS
             if not ok.all():
@@ -694,7 +693,7 @@ class Simulator:
             lon = np.round(geo[:, 1] * 1e7).astype(np.int64).tolist()
             alt = np.round(geo[:, 2] * 1000).astype(np.int64).tolist()
             rel = np.round((f.home[idx, 2] - p[:, 2]) * 1000).astype(np.int64).tolist()
-            vcm = np.clip(np.round(v * 100), -32768, 32767).astype(np.int64).T.tolist()
+            vcm = np.minimum(np.maximum(np.round(v * 100), -32768), 32767).astype(np.int64).T.tolist()
             hdg = (np.round(np.degrees(f.yaw[idx]) * 100).astype(np.int64) % 36000).tolist()
             mt = MT[33]
             self._emit_many(mt, ii, map(mt.layout.pack, boot_ms, lat, lon, alt, rel, vcm[0], vcm[1], vcm[2], hdg))
@@ -713,7 +712,7 @@ class Simulator:
             pitch = (-np.arctan2(fwd, 9.80665)).tolist()
             yaw = yaw_a.tolist()
             yr = f.sp_yaw_rate[idx]
-            rate = np.where(np.isfinite(yr) & (f.mode[idx] == Mode.EXTERNAL), yr, 0.0).tolist()
+            rate = np.where(np.isfinite(yr) & (f.mode[idx] == _EXTERNAL), yr, 0.0).tolist()
             zeros = [0.0] * len(ii)
             mt = MT[30]
             self._emit_many(mt, ii, map(mt.layout.pack, boot_ms, roll, pitch, yaw, zeros, zeros, rate))
@@ -818,40 +817,47 @@ class Simulator:
                                              param_count=len(values), param_index=index), link)
 
     # ------------------------------------------------------------------ receiving
-    def _on_readable(self, sock: socket.socket, data: tuple[int, int]) -> None:
-        # One datagram per readiness event: epoll is level-triggered, so the next poll reports
-        # the socket again while more are queued (bounded: one busy socket cannot starve the
-        # tick, and no failing recv is spent on finding the queue empty).
-        i, link = data
-        try:
-            buf = sock.recv(2048)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:  # ICMP port unreachable reported on the socket, and the like
-            self.stats["send_errors"] += 1
-            return
-        if self.silent_l[i]:
-            self.stats["rx_dropped"] += 1
-            return
-        if self._fast_rx:
-            # The common case, a datagram holding one unsigned SET_POSITION_TARGET_LOCAL_NED,
-            # without building a Packet (parse() takes every other case, with the same checks).
-            n = len(buf)
-            if (n >= 12 and buf[0] == 0xFD and buf[7] == 84 and n == buf[1] + 12 and not buf[2] and not buf[8]
-                    and not buf[9] and _crc16(_SPT_EXTRA, _crc16(buf[1:n - 2])) == buf[n - 2] | (buf[n - 1] << 8)):
-                self.stats["rx"] += 1
-                self._setpoint(i, buf[10:n - 2])
-                return
+    def _on_events(self, events: list[tuple[int, int]]) -> None:
+        """Read the sockets epoll reported ready, one datagram each.
+
+        epoll is level-triggered, so the next poll reports a socket again while more are
+        queued: bounded (one busy socket cannot starve the tick), and no failing recv is spent
+        on finding a queue empty.
+        """
+        fds, silent, stats = self._fds, self.silent_l, self.stats
+        fast = self._fast_rx
+        setpoint, crc = self._setpoint, _crc16
+        for fd, _ in events:
+            sock, (i, link) = fds[fd]
+            try:
+                buf = sock.recv(2048)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:  # ICMP port unreachable reported on the socket, and the like
+                stats["send_errors"] += 1
+                continue
+            if silent[i]:
+                stats["rx_dropped"] += 1
+                continue
+            if fast:
+                # The common case, a datagram holding one unsigned SET_POSITION_TARGET_LOCAL_NED,
+                # without building a Packet (parse() takes every other case, with the same checks).
+                n = len(buf)
+                if (n >= 12 and buf[0] == 0xFD and buf[7] == 84 and n == buf[1] + 12 and not buf[2] and not buf[8]
+                        and not buf[9] and crc(_SPT_EXTRA, crc(buf[1:n - 2])) == buf[n - 2] | (buf[n - 1] << 8)):
+                    stats["rx"] += 1
+                    setpoint(i, buf[10:n - 2])
+                else:
+                    self._on_datagram(i, link, buf)
+                continue
+            cfg = self.cfg
+            if cfg.loss_down and self.rng.random() < cfg.loss_down:
+                stats["rx_dropped"] += 1
+                continue
+            if cfg.latency_s or cfg.jitter_s:
+                self._delay(("rx", i, link, buf), (i, link))
+                continue
             self._on_datagram(i, link, buf)
-            return
-        cfg = self.cfg
-        if cfg.loss_down and self.rng.random() < cfg.loss_down:
-            self.stats["rx_dropped"] += 1
-            return
-        if cfg.latency_s or cfg.jitter_s:
-            self._delay(("rx", i, link, buf), (i, link))
-            return
-        self._on_datagram(i, link, buf)
 
     def _on_datagram(self, i: int, link: int, buf: bytes) -> None:
         key = self.cfg.signing_key
