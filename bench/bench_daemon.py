@@ -16,6 +16,9 @@ and a setpoint subscriber counts what comes back. After a warm-up it measures, o
   (median of per-tick medians, and the maximum), against the state period;
 * the rates actually achieved by the publisher and received back.
 
+``--no-inputs`` runs the daemon without its per-tick ``TickInputs`` record (on by
+default), to measure what the record costs.
+
 The payloads are encoded once; only the loop and Zenoh run in the measured window.
 Output: a table, and JSON with ``--json FILE``. Not a test: figures depend on the machine.
 """
@@ -30,6 +33,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -41,6 +45,13 @@ from guidance.scenario import load_scenario  # noqa: E402
 from guidance.zenoh_session import build_config, free_tcp_port, router_config  # noqa: E402
 
 SCENARIO = "paper-4.2a"
+
+
+class _Ids(msgspec.Struct):
+    ids: list[int]
+
+
+_ids_only = msgspec.json.Decoder(_Ids)
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 
 
@@ -49,7 +60,8 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
 
 
-def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float) -> dict:
+def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float,
+            daemon_args: list[str] | None = None) -> dict:
     keys = wire.Keys(load_scenario(SCENARIO).prefix)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(router_config([ep]))
@@ -64,8 +76,10 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
         received["setpoints"] += 1
 
     def on_batch(s: zenoh.Sample) -> None:
+        # Only the ids: a full SetpointBatch check of 10,000 rows would hold this process's GIL
+        # for ~10 ms a message, and with BLOCK the router could then hold back the daemon's put.
         received["batches"] += 1
-        received["setpoints"] += len(wire.decode(s.payload.to_bytes(), wire.SetpointBatch).ids)
+        received["setpoints"] += len(_ids_only.decode(s.payload.to_bytes()).ids)
 
     subs = [net.declare_subscriber(keys.setpoint("*"), on_sp),
             net.declare_subscriber(keys.setpoint_batch("*"), on_batch),
@@ -107,6 +121,7 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
     extra = ["--metrics-period", "1", "--rate", str(tick_hz)]
     if mode == "batch":
         extra.append("--batch")
+    extra += daemon_args or []
     daemon = DaemonProcess.start(SCENARIO, connect=ep, extra=extra)
     pub_thread = threading.Thread(target=publish, daemon=True)
     try:
@@ -168,12 +183,16 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=3.0)
     ap.add_argument("--state-hz", type=float, default=20.0)
     ap.add_argument("--tick-hz", type=float, default=20.0, help="the daemon's --rate")
+    ap.add_argument("--no-inputs", action="store_true",
+                    help="run the daemon with --no-inputs (no per-tick TickInputs record), to measure its cost")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     rows = []
     for n in args.n:
         for mode in args.modes:
-            row = run_one(n, mode, args.seconds, args.warmup, args.state_hz, args.tick_hz)
+            row = run_one(n, mode, args.seconds, args.warmup, args.state_hz, args.tick_hz,
+                          ["--no-inputs"] if args.no_inputs else [])
+            row["tick_inputs"] = not args.no_inputs
             rows.append(row)
             print(json.dumps(row), flush=True)
     print()
