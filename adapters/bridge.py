@@ -485,6 +485,8 @@ class Bridge:
         self.overruns = 0
         self.tick_time_max = 0.0
         self.wakeups = 0
+        # Zenoh receipt -> MAVLink sent, per forwarded setpoint, since the last metrics (for the metrics)
+        self._fwd_delay: list[float] = []
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> int:
         """Run until ``stop`` is set (then stop every vehicle in a controlled way) or ``duration_s`` passes."""
@@ -556,11 +558,18 @@ class Bridge:
         """Send the fresh setpoints now (this thread owns the links; Zenoh's threads only noted the ids)."""
         self.wakeups += 1
         now = time.monotonic()
-        by_id = self.by_id
-        for uid in self.io.take_fresh():
+        by_id, setpoints, sent_rx = self.by_id, self.io.setpoints, []
+        for uid in sorted(self.io.take_fresh()):  # ascending ids: the order the daemon computed them in
             v = by_id.get(uid)
-            if v is not None:
-                v.forward(now)
+            if v is not None and v.forward(now):
+                sp = setpoints.get(uid)
+                if sp is not None:
+                    sent_rx.append(sp.rx)
+        if sent_rx:
+            done = time.monotonic()
+            delays = self._fwd_delay
+            if len(delays) < 200_000:  # bounded between metrics
+                delays.extend(done - rx for rx in sent_rx)
 
     def _metrics(self, win, final: bool = False, t0: float = 0.0, cpu0: float = 0.0):
         now, cpu = time.monotonic(), time.process_time()
@@ -579,10 +588,22 @@ class Bridge:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "tick_ms_max": round(1000 * self.tick_time_max, 3),
+            # Zenoh receipt to the setpoint's sendto (ms), forwarded ones since the last metrics
+            "forward_delay_ms_p50": self._delay_pct(50),
+            "forward_delay_ms_p99": self._delay_pct(99),
+            "forward_delay_ms_max": self._delay_pct(100),
             "setpoints_received": self.io.received,
             "drops": dict(self.io.drops),
             "phases": dict(Counter(v.lc.phase for v in self.vehicles)),
         }
+        self._fwd_delay = []
         self.io.publish_metrics(self.name, values)
         (log.info if final else log.debug)("metrics: %s", values)
         return (now, cpu, sent)
+
+    def _delay_pct(self, q: float) -> float | None:
+        d = self._fwd_delay
+        if not d:
+            return None
+        d = sorted(d)
+        return round(1000.0 * d[min(len(d) - 1, int(q / 100.0 * len(d)))], 3)

@@ -345,7 +345,15 @@ def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
-def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path, publish: str = "keys") -> dict:
+def bridge_slices(n: int, bridges: int) -> list[range]:
+    """Contiguous slices of the swarm's indices, one per bridge process, sizes differing by at most one."""
+    k = max(1, min(bridges, n))
+    cuts = [round(i * n / k) for i in range(k + 1)]
+    return [range(cuts[i], cuts[i + 1]) for i in range(k)]
+
+
+def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path, publish: str = "keys",
+            bridges: int = 1) -> dict:
     import zenoh
 
     from adapters.geo import NedRotation
@@ -370,7 +378,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     procs: list[Proc] = []
     phases: dict[int, str] = {}
     metrics: dict[str, dict] = {}
-    result: dict = {"n": n, "publish": publish}
+    result: dict = {"n": n, "publish": publish, "bridges": len(bridge_slices(n, bridges))}
 
     def on_status(s) -> None:  # noqa: ANN001
         st = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
@@ -378,7 +386,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
     def on_metrics(s) -> None:  # noqa: ANN001
         m = wire.decode(s.payload.to_bytes(), wire.Metrics)
-        metrics[m.part] = m.values
+        metrics[m.part if m.part != "bridge" else "bridge/" + str(s.key_expr).rsplit("/", 1)[-1]] = m.values
 
     session = None
     subs = []
@@ -400,8 +408,18 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
                       work / f"daemon-{n}.log")
         procs.append(daemon)
         t_bridge = time.monotonic()
-        bridge = Proc("bridge", [py, "-m", "adapters.cli", str(path)] + zargs, work / f"bridge-{n}.log")
-        procs.append(bridge)
+        bridge_procs = []
+        slices = bridge_slices(n, bridges)
+        for b, sl in enumerate(slices):
+            if len(slices) == 1:
+                cmd = [py, "-m", "adapters.cli", str(path)]
+            else:  # a slice of the fleet: its vehicles on their default URLs (udpin, port_base + index)
+                cmd = [py, "-m", "adapters.cli", str(path), "--only-listed"]
+                for i in sl:
+                    cmd += ["--vehicle", f"{ids[i]}=udpin:{sc.vehicles.host}:{port_base + i}"]
+            bp = Proc("bridge" if len(slices) == 1 else f"bridge{b}", cmd + zargs, work / f"bridge{b}-{n}.log")
+            procs.append(bp)
+            bridge_procs.append(bp)
         end = t_bridge + bringup_timeout
         last_print = 0.0
         while time.monotonic() < end:
@@ -435,16 +453,20 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
         me1 = time.process_time()
         dt = m1 - m0
         result["cpu_pct"] = {k: round(100 * (cpu1[k] - cpu0[k]) / dt, 1) for k in cpu0}
+        result["cpu_pct"]["bridges"] = round(sum(v for k, v in result["cpu_pct"].items() if k.startswith("bridge")), 1)
         result["cpu_pct"]["bench"] = round(100 * (me1 - me0) / dt, 1)
         result["not_flying_at_end"] = sum(1 for u in ids if phases.get(u) != "flying")
-        result["bridge_metrics"] = {k: metrics.get("bridge", {}).get(k) for k in (
-            "cpu_pct", "setpoint_hz_per_vehicle", "overruns", "tick_ms_max", "setpoints_forwarded", "setpoints_resent")}
+        result["bridge_metrics"] = {name: {k: m.get(k) for k in (
+            "vehicles", "cpu_pct", "setpoint_hz_per_vehicle", "overruns", "tick_ms_max", "setpoints_forwarded", "setpoints_resent",
+            "forward_delay_ms_p50", "forward_delay_ms_p99", "forward_delay_ms_max")}
+            for name, m in sorted(metrics.items()) if name.startswith("bridge/")}
         result["daemon_metrics"] = {k: metrics.get("guidance", {}).get(k) for k in (
             "tick_p50_s", "tick_p99_s", "overruns", "missed_ticks", "uavs_live", "uavs_stale")}
         daemon.stop(30)
         if not Path(rec_path).exists():
             raise RuntimeError("the daemon wrote no record:\n" + daemon.text()[-3000:])
-        bridge.stop(60)
+        for bp in bridge_procs:
+            bp.stop(60)
         sitl_summary = [ln for ln in sitl.text().splitlines() if ln.startswith("sitl: ")]
         sitl.stop(30)
         result["sitl_summary"] = sitl_summary[-1] if sitl_summary else ""
@@ -496,19 +518,24 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
 
 def table(results: list[dict]) -> str:
-    head = ("N", "setpoints", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
+    head = ("N", "setpoints", "bridges", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
             "since bridge med/p99 ms", "telem period ms", "sp Hz at vehicle",
-            "CPU % router/sitl/bridge/daemon")
+            "CPU % router/sitl/bridge(s)/daemon", "bridge rx->sent med/p99 ms")
     rows = [head]
     for r in results:
         c = r["cpu_pct"]
-        rows.append((str(r["n"]), r.get("publish", "keys"), f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
+        bm = list(r.get("bridge_metrics", {}).values())
+        p50 = [m["forward_delay_ms_p50"] for m in bm if m.get("forward_delay_ms_p50") is not None]
+        p99 = [m["forward_delay_ms_p99"] for m in bm if m.get("forward_delay_ms_p99") is not None]
+        fwd = f"{max(p50):.2f} / {max(p99):.2f}" if p50 and p99 else "-"
+        rows.append((str(r["n"]), r.get("publish", "keys"), str(r.get("bridges", 1)), f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
                      f"{r['latency_after_tick_end_ms']['median']:.2f} / {r['latency_after_tick_end_ms']['p99']:.2f}",
                      f"{r['daemon_tick_ms']['median']:.2f} / {r['daemon_tick_ms']['p99']:.2f}",
                      f"{r['delivered_pct']:.1f}", f"{r['state_age_ms']['median']:.1f} / {r['state_age_ms']['p99']:.1f}",
                      f"{r['bridge_age_ms']['median']:.1f} / {r['bridge_age_ms']['p99']:.1f}",
                      f"{r['telemetry_period_ms']:.0f}", f"{r['setpoint_hz_at_vehicle']:.1f}",
-                     f"{c['router']:.0f} / {c['sitl']:.0f} / {c['bridge']:.0f} / {c['daemon']:.0f}"))
+                     f"{c['router']:.0f} / {c['sitl']:.0f} / {c['bridges']:.0f} / {c['daemon']:.0f}",
+                     fwd))
     w = [max(len(row[i]) for row in rows) for i in range(len(head))]
     lines = [" | ".join(x.ljust(w[i]) for i, x in enumerate(row)) for row in rows]
     lines.insert(1, "-+-".join("-" * x for x in w))
@@ -526,6 +553,9 @@ def main() -> int:
     ap.add_argument("--publish", choices=["keys", "batch"], nargs="+", default=["keys"],
                     help="the daemon's setpoints: per-UAV keys (setpoint/{id}) and/or one SetpointBatch per tick "
                          "(setpoints/{shard}); each value is a run per N (default keys)")
+    ap.add_argument("--bridges", type=int, default=1, metavar="K",
+                    help="bridge processes, each with a contiguous slice of the vehicles (--only-listed --vehicle ID=URL); "
+                         "default 1")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
     args = ap.parse_args()
@@ -535,7 +565,7 @@ def main() -> int:
         for n in args.n:
             for publish in args.publish:
                 print(f"N={n}, setpoints as {publish}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
-                r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish)
+                r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish, args.bridges)
                 results.append(r)
                 print(json.dumps(r, indent=None, default=float), flush=True)
                 for f in (work / f"{n}-{publish}").glob("*.tlog"):
