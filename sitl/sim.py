@@ -32,7 +32,6 @@ import struct
 import sys
 import time
 from dataclasses import dataclass, field
-from itertools import chain
 from pathlib import Path
 from typing import Callable
 
@@ -84,6 +83,10 @@ MT_SPT = msg_type(84)
 _SPT_EXTRA = MT_SPT.extra_byte
 _SPT_SIZE = MT_SPT.layout.size
 _SPT_UNPACK = MT_SPT.layout.unpack
+# The same layout as a numpy record, to read a tick's worth of setpoint payloads in one go.
+_SPT_DTYPE = np.dtype([(name, {"I": "<u4", "f": "<f4", "H": "<u2", "B": "u1"}[code])
+                       for name, code in zip(MT_SPT.fields, MT_SPT.layout.format.lstrip("<"))])
+assert _SPT_DTYPE.itemsize == _SPT_SIZE
 assert MT_SPT.fields[:16] == ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate",
                               "type_mask", "target_system", "target_component", "coordinate_frame")
 MT_CMD_LONG = msg_type(76)
@@ -333,8 +336,8 @@ class Simulator:
         self._odirty: list[int] = []  # link * n + i of each non-empty buffer, in order
         self._ocount = [[0] * n, [0] * n]  # packets in each buffer
         # Accepted setpoints since the last tick, applied to the fleet's arrays in one step
-        # (_apply_setpoints) before anything else reads them: i -> (kind, body, vel, pos, yaw, yaw_rate).
-        self._sp_pending: dict[int, tuple] = {}
+        # (_apply_setpoints) before anything else reads them: i -> the (padded) payload.
+        self._sp_pending: dict[int, bytes] = {}
         self._wall0 = 0.0
         self._handlers: dict[int, Callable] = {
             84: self._on_setpoint, 76: self._on_command_long, 75: self._on_command_int, 11: self._on_set_mode,
@@ -925,21 +928,11 @@ class Simulator:
             elif f.mode[i] != Mode.EXTERNAL:
                 return  # ArduPilot ignores targets outside GUIDED
         self.stats["setpoints"] += 1
-        has_vel, has_pos = kind != SP_POS, kind != SP_VEL
-        if not has_vel:
-            vx = vy = vz = 0.0
-        if not has_pos:
-            x = y = z = 0.0
-        yaw = yaw if not (mask & MASK_YAW_IGNORE) and math.isfinite(yaw) else math.nan
-        yaw_rate = yaw_rate if not (mask & MASK_YAW_RATE_IGNORE) and math.isfinite(yaw_rate) else math.nan
         pend = self._sp_pending
-        prev = pend.get(i)
-        if prev is not None and not (has_vel and has_pos):  # keep the earlier one's part this one leaves alone
-            if not has_vel and prev[10]:
-                vx, vy, vz, has_vel = prev[2], prev[3], prev[4], True
-            if not has_pos and prev[11]:
-                x, y, z, has_pos = prev[5], prev[6], prev[7], True
-        pend[i] = (kind, 1.0 if frame_ == 8 else 0.0, vx, vy, vz, x, y, z, yaw, yaw_rate, has_vel, has_pos)
+        if i in pend:  # a second one before the tick: the first goes in first, as one by one
+            self._apply_setpoints()
+            pend = self._sp_pending
+        pend[i] = payload
 
     def _apply_setpoints(self) -> None:
         """Write the setpoints accepted since the last call into the fleet's arrays, in one step."""
@@ -949,19 +942,26 @@ class Simulator:
         self._sp_pending = {}
         f = self.fleet
         idx = np.fromiter(pend, dtype=np.int64, count=len(pend))
-        a = np.fromiter(chain.from_iterable(pend.values()), dtype=np.float64, count=12 * len(pend)).reshape(-1, 12)
-        f.sp_kind[idx] = a[:, 0]
-        f.sp_body[idx] = a[:, 1] != 0
-        hv, hp = a[:, 10] != 0, a[:, 11] != 0
+        a = np.frombuffer(b"".join(pend.values()), dtype=_SPT_DTYPE)
+        mask, frame_ = a["type_mask"], a["coordinate_frame"]
+        low = mask & 0x3FF
+        kind = np.zeros(len(idx), dtype=np.int8)
+        for (fr, m), k in ACCEPTED_MASKS.items():  # every one here was accepted, so each gets a kind
+            kind[(frame_ == fr) & (low == m)] = k
+        f.sp_kind[idx] = kind
+        f.sp_body[idx] = frame_ == 8
+        hv, hp = kind != SP_POS, kind != SP_VEL
+        vel = np.stack((a["vx"], a["vy"], a["vz"]), axis=1).astype(np.float64)
         if hv.all():
-            f.sp_vel[idx] = a[:, 2:5]
+            f.sp_vel[idx] = vel
         elif hv.any():
-            f.sp_vel[idx[hv]] = a[hv, 2:5]
+            f.sp_vel[idx[hv]] = vel[hv]
         if hp.any():
             j = idx[hp]
-            f.sp_pos[j] = f.home[j] + a[hp, 5:8]
-        f.sp_yaw[idx] = a[:, 8]
-        f.sp_yaw_rate[idx] = a[:, 9]
+            f.sp_pos[j] = f.home[j] + np.stack((a["x"], a["y"], a["z"]), axis=1).astype(np.float64)[hp]
+        yaw, rate = a["yaw"].astype(np.float64), a["yaw_rate"].astype(np.float64)
+        f.sp_yaw[idx] = np.where(((mask & MASK_YAW_IGNORE) == 0) & np.isfinite(yaw), yaw, np.nan)
+        f.sp_yaw_rate[idx] = np.where(((mask & MASK_YAW_RATE_IGNORE) == 0) & np.isfinite(rate), rate, np.nan)
         f.sp_time[idx] = self.sim_now
 
     def _on_command_long(self, i: int, link: int, pkt) -> None:
