@@ -470,16 +470,24 @@ class VehicleBridge:
 class Bridge:
     """Many vehicles in one thread: a selector for their links and a fixed-rate tick."""
 
-    def __init__(self, scenario, specs: list[VehicleSpec], session, *, name: str | None = None) -> None:
+    def __init__(self, scenario, specs: list[VehicleSpec], session, *, name: str | None = None,
+                 quiet_streams: bool = False) -> None:
+        """quiet_streams: ask pymavlink-linked vehicles to stop the streams the bridge never reads
+        (``adapters.pymavlink_link.QUIET_STREAMS``: LOCAL_POSITION_NED, ATTITUDE)."""
         self.scenario = scenario
         self.period = 1.0 / scenario.rates.setpoint_hz
         self.io = ZenohIO(session, scenario.prefix, [s.uav_id for s in specs])
         self.name = name or f"pid{os.getpid()}"
-        self.vehicles = [
-            VehicleBridge(s, make_link(s.backend, s.url, sysid=s.sysid, signing_key=s.signing_key,
-                                       telemetry_hz=scenario.rates.telemetry_hz), scenario, self.io)
-            for s in specs
-        ]
+
+        def link(s: VehicleSpec) -> Link:
+            kw = dict(sysid=s.sysid, signing_key=s.signing_key, telemetry_hz=scenario.rates.telemetry_hz)
+            if quiet_streams and s.backend == "pymavlink":
+                from adapters.pymavlink_link import QUIET_STREAMS
+
+                kw["quiet_streams"] = QUIET_STREAMS
+            return make_link(s.backend, s.url, **kw)
+
+        self.vehicles = [VehicleBridge(s, link(s), scenario, self.io) for s in specs]
         self.by_id = {v.id: v for v in self.vehicles}
         self.ticks = 0
         self.overruns = 0
@@ -588,22 +596,15 @@ class Bridge:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "tick_ms_max": round(1000 * self.tick_time_max, 3),
-            # Zenoh receipt to the setpoint's sendto (ms), forwarded ones since the last metrics
-            "forward_delay_ms_p50": self._delay_pct(50),
-            "forward_delay_ms_p99": self._delay_pct(99),
-            "forward_delay_ms_max": self._delay_pct(100),
             "setpoints_received": self.io.received,
             "drops": dict(self.io.drops),
             "phases": dict(Counter(v.lc.phase for v in self.vehicles)),
         }
+        if self._fwd_delay:  # Zenoh receipt to the setpoint's sendto (ms), forwarded ones since the last metrics
+            d = sorted(self._fwd_delay)
+            for q in (50, 99, 100):
+                values[f"forward_delay_ms_{'max' if q == 100 else f'p{q}'}"] = round(1000.0 * d[min(len(d) - 1, int(q / 100.0 * len(d)))], 3)
         self._fwd_delay = []
         self.io.publish_metrics(self.name, values)
         (log.info if final else log.debug)("metrics: %s", values)
         return (now, cpu, sent)
-
-    def _delay_pct(self, q: float) -> float | None:
-        d = self._fwd_delay
-        if not d:
-            return None
-        d = sorted(d)
-        return round(1000.0 * d[min(len(d) - 1, int(q / 100.0 * len(d)))], 3)

@@ -45,6 +45,9 @@ def register(subparsers) -> None:
     p.add_argument("--only-listed", action="store_true", help="bridge only the --vehicle ones, not the scenario's")
     p.add_argument("--end-action", choices=["hold", "land", "return"], help="override bridge.end_action")
     p.add_argument("--lost-action", choices=["hold", "land", "return"], help="override bridge.lost_action")
+    p.add_argument("--quiet-streams", action="store_true",
+                   help="ask each vehicle (pymavlink) to stop LOCAL_POSITION_NED and ATTITUDE, which the bridge never "
+                        "reads (SET_MESSAGE_INTERVAL -1); not when another ground station shares the link")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds (as on SIGTERM)")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     log.info("bridging %d vehicles under %s: %s", len(specs), sc.prefix,
              ", ".join(f"{s.uav_id}={s.url}({s.backend})" for s in specs))
     with open_session(config_from_args(args, sc)) as session:
-        bridge = Bridge(sc, specs, session)
+        bridge = Bridge(sc, specs, session, quiet_streams=args.quiet_streams)
         return bridge.run(stop, duration_s=args.duration)
 
 

@@ -22,7 +22,7 @@ from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 from adapters.link import Link, Pending  # noqa: E402
 from adapters.urls import LinkUrl  # noqa: E402
 
-__all__ = ["PymavlinkLink", "TYPE_MASK_VELOCITY", "px4_custom_mode", "result_name"]
+__all__ = ["PymavlinkLink", "TYPE_MASK_VELOCITY", "QUIET_STREAMS", "px4_custom_mode", "result_name"]
 
 log = logging.getLogger("adapters.pymavlink")
 mavlink = mavutil.mavlink
@@ -50,6 +50,11 @@ _HDR2 = struct.Struct("<BBBBBBBHB")
 _GPI_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _GPI_CRC_EXTRA = mavlink.MAVLink_global_position_int_message.crc_extra
 _GPI = struct.Struct("<IiiiihhhH")
+# What the bridge never reads and a vehicle streams at the telemetry rate (PX4's default
+# streams, the stand-in's): LOCAL_POSITION_NED and ATTITUDE. Switched off with
+# ``--quiet-streams`` only: another ground station on the same link may want them.
+QUIET_STREAMS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE)
+QUIET_TRIES = 5
 _WANTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
                      mavlink.MAVLINK_MSG_ID_PARAM_VALUE, mavlink.MAVLINK_MSG_ID_HOME_POSITION})
 try:  # what pymavlink uses when it is installed (it is a dependency here)
@@ -89,8 +94,13 @@ class PymavlinkLink(Link):
     name = "pymavlink"
 
     def __init__(self, url: LinkUrl, *, source_system: int = 245, source_component: int = 190,
-                 resend_s: float = 0.5, tries: int = 5, **kw) -> None:
+                 resend_s: float = 0.5, tries: int = 5, quiet_streams: tuple[int, ...] = (), **kw) -> None:
         super().__init__(url, **kw)
+        # Message ids to switch off once positions flow (SET_MESSAGE_INTERVAL -1; opt-in, see QUIET_STREAMS)
+        self.quiet_streams = tuple(quiet_streams)
+        self._quiet_seen: set[int] = set()  # of those, the ones that still arrived since the last request
+        self._quiet_tries = 0
+        self._next_quiet = 0.0
         self.source_system, self.source_component = source_system, source_component
         self.resend_s, self.tries = resend_s, tries
         self.conn = None
@@ -159,7 +169,7 @@ class PymavlinkLink(Link):
         """Read datagrams off the UDP socket and decode only what ``_handle`` acts on (bounded)."""
         conn = self.conn
         sock, mav = conn.port, conn.mav
-        wanted, skipped = _WANTED, 0
+        wanted, skipped, quiet = _WANTED, 0, self.quiet_streams
         for _ in range(1000):
             try:
                 data, addr = sock.recvfrom(65535)
@@ -189,6 +199,8 @@ class PymavlinkLink(Link):
                     self._parse_rest(data[i:end])
                 else:
                     skipped += 1
+                    if quiet and msgid in quiet:
+                        self._quiet_seen.add(msgid)
                 i = end
         self.skipped += skipped
 
@@ -302,6 +314,16 @@ class PymavlinkLink(Link):
             self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid,
                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                        1e6 / self.telemetry_hz, 0, 0, 0, 0, 0)
+        if self.quiet_streams and self.telem.pos_count and now >= self._next_quiet and self._quiet_tries < QUIET_TRIES:
+            # Fire and forget, checked by what still arrives: resent (bounded) while a quiet stream is seen.
+            ids = self.quiet_streams if self._quiet_tries == 0 else tuple(sorted(self._quiet_seen))
+            if ids:
+                self._quiet_tries += 1
+                for mid in ids:
+                    self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid,
+                               mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, -1, 0, 0, 0, 0, 0)
+            self._quiet_seen.clear()
+            self._next_quiet = now + 2.0
         for cid, cmd in list(self._cmds.items()):
             if now < cmd.next_t:
                 continue
@@ -423,8 +445,14 @@ class PymavlinkLink(Link):
 
     def _write(self, buf: bytes) -> None:
         """What ``MAVLink.send`` does after packing: write, then the sequence and the counters."""
-        mav = self.conn.mav
-        self.conn.write(buf)
+        conn = self.conn
+        mav = conn.mav
+        clients = conn.clients if self._fast_in and conn.udp_server else None
+        if clients is not None and len(clients) == 1:  # mavudp.write's case of one peer, without its per-call set walk
+            for addr in clients:
+                conn.port.sendto(buf, addr)
+        else:
+            conn.write(buf)
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(buf)

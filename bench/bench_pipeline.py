@@ -353,7 +353,7 @@ def bridge_slices(n: int, bridges: int) -> list[range]:
 
 
 def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path, publish: str = "keys",
-            bridges: int = 1) -> dict:
+            bridges: int = 1, quiet_streams: bool = False) -> dict:
     import zenoh
 
     from adapters.geo import NedRotation
@@ -378,7 +378,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     procs: list[Proc] = []
     phases: dict[int, str] = {}
     metrics: dict[str, dict] = {}
-    result: dict = {"n": n, "publish": publish, "bridges": len(bridge_slices(n, bridges))}
+    result: dict = {"n": n, "publish": publish, "bridges": len(bridge_slices(n, bridges)), "quiet_streams": quiet_streams}
 
     def on_status(s) -> None:  # noqa: ANN001
         st = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
@@ -417,6 +417,8 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
                 cmd = [py, "-m", "adapters.cli", str(path), "--only-listed"]
                 for i in sl:
                     cmd += ["--vehicle", f"{ids[i]}=udpin:{sc.vehicles.host}:{port_base + i}"]
+            if quiet_streams:
+                cmd.append("--quiet-streams")
             bp = Proc("bridge" if len(slices) == 1 else f"bridge{b}", cmd + zargs, work / f"bridge{b}-{n}.log")
             procs.append(bp)
             bridge_procs.append(bp)
@@ -518,7 +520,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
 
 def table(results: list[dict]) -> str:
-    head = ("N", "setpoints", "bridges", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
+    head = ("N", "setpoints", "bridges", "quiet", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
             "since bridge med/p99 ms", "telem period ms", "sp Hz at vehicle",
             "CPU % router/sitl/bridge(s)/daemon", "bridge rx->sent med/p99 ms")
     rows = [head]
@@ -528,7 +530,8 @@ def table(results: list[dict]) -> str:
         p50 = [m["forward_delay_ms_p50"] for m in bm if m.get("forward_delay_ms_p50") is not None]
         p99 = [m["forward_delay_ms_p99"] for m in bm if m.get("forward_delay_ms_p99") is not None]
         fwd = f"{max(p50):.2f} / {max(p99):.2f}" if p50 and p99 else "-"
-        rows.append((str(r["n"]), r.get("publish", "keys"), str(r.get("bridges", 1)), f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
+        rows.append((str(r["n"]), r.get("publish", "keys"), str(r.get("bridges", 1)),
+                     "yes" if r.get("quiet_streams") else "no", f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
                      f"{r['latency_after_tick_end_ms']['median']:.2f} / {r['latency_after_tick_end_ms']['p99']:.2f}",
                      f"{r['daemon_tick_ms']['median']:.2f} / {r['daemon_tick_ms']['p99']:.2f}",
                      f"{r['delivered_pct']:.1f}", f"{r['state_age_ms']['median']:.1f} / {r['state_age_ms']['p99']:.1f}",
@@ -556,6 +559,8 @@ def main() -> int:
     ap.add_argument("--bridges", type=int, default=1, metavar="K",
                     help="bridge processes, each with a contiguous slice of the vehicles (--only-listed --vehicle ID=URL); "
                          "default 1")
+    ap.add_argument("--quiet-streams", action="store_true",
+                    help="bridges ask the stand-in to stop LOCAL_POSITION_NED and ATTITUDE (never read by the bridge)")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
     args = ap.parse_args()
@@ -565,7 +570,8 @@ def main() -> int:
         for n in args.n:
             for publish in args.publish:
                 print(f"N={n}, setpoints as {publish}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
-                r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish, args.bridges)
+                r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish, args.bridges,
+                              args.quiet_streams)
                 results.append(r)
                 print(json.dumps(r, indent=None, default=float), flush=True)
                 for f in (work / f"{n}-{publish}").glob("*.tlog"):

@@ -259,3 +259,45 @@ def test_bundled_datagram_decodes_only_what_the_bridge_uses(pair):
     # the link still answers the peer (its address was learnt from the datagrams)
     link.send_velocity(0.5, 0.0, 0.0)
     assert recv(peer, "SET_POSITION_TARGET_LOCAL_NED") is not None
+
+
+def test_quiet_streams_asks_off_and_repeats_only_while_they_arrive():
+    port = free_udp_port()
+    link = PymavlinkLink(parse_url(f"udpin:127.0.0.1:{port}"), quiet_streams=(32, 30))
+    link.open()
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    try:
+        px4_heartbeat(peer)
+        assert poll(link, lambda: link.telem.sysid == 3)
+        def quiet_request(timeout):  # SET_MESSAGE_INTERVAL for one of the quiet ids (not the GPI request)
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                m = recv(peer, "COMMAND_LONG", timeout=0.05, link=link, command=511)
+                if m is not None and int(m.param1) in (30, 32):
+                    return m
+            return None
+
+        # nothing asked before positions flow
+        assert quiet_request(0.3) is None
+        peer.mav.global_position_int_send(10, 473977420, 85455940, 498000, 10000, 0, 0, 0, 0)
+        assert poll(link, lambda: link.telem.pos_count == 1)
+        asked = set()
+        end = time.monotonic() + 3
+        while len(asked) < 2 and time.monotonic() < end:
+            m = quiet_request(0.2)
+            if m is not None:
+                assert m.param2 == -1
+                asked.add(int(m.param1))
+        assert asked == {30, 32}
+        # ATTITUDE keeps coming, LOCAL_POSITION_NED stopped: the next request is for ATTITUDE only
+        peer.mav.attitude_send(20, 0, 0, 0, 0, 0, 0)
+        assert poll(link, lambda: 30 in link._quiet_seen)
+        link._next_quiet = 0.0
+        m = quiet_request(1.0)
+        assert m is not None and int(m.param1) == 30
+        link._next_quiet = 0.0
+        assert quiet_request(0.3) is None  # nothing seen since
+        assert link._quiet_tries == 2
+    finally:
+        peer.close()
+        link.close()
