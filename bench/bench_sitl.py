@@ -1,22 +1,27 @@
 """Benchmark: the largest fleet the stand-in keeps in real time on one core.
 
 For each vehicle count N, the stand-in (``python -m sitl.cli``, default rates) runs in its
-own process (one thread: it can use one core at most; ``--pin`` also pins it to core 0 and
-the client to core 1, which only helps on an otherwise idle machine); the client receives every vehicle's
-telemetry on N udpin sockets (one selector) and sends 20 Hz
-SET_POSITION_TARGET_LOCAL_NED velocity setpoints to every vehicle. After a warm-up the
-client measures for ``--seconds``:
+own process, one thread. By default it is pinned to core 0 and this client to core 1
+(``--no-pin`` leaves both to the scheduler), so "one core" is literal and the client's own
+work is not charged to the stand-in. The client receives every vehicle's telemetry on N
+udpin sockets (one epoll) and sends 20 Hz SET_POSITION_TARGET_LOCAL_NED velocity setpoints
+to every vehicle. It is lean on purpose (one recv per ready socket, header-only counting,
+a CRC check of each GLOBAL_POSITION_INT) and reports its own CPU, so that it is visibly not
+the bottleneck. The measurement starts ``--warmup`` seconds after the stand-in says it is
+ready, and lasts ``--seconds``:
 
 - RTF: the vehicles' own clock (GLOBAL_POSITION_INT time_boot_ms) advanced over the
   window divided by the wall time (the sim clock lags when the loop is overloaded);
 - late telemetry: GLOBAL_POSITION_INT gaps longer than two periods (0.2 s at 10 Hz);
 - received/expected GLOBAL_POSITION_INT;
-- the stand-in's CPU time over the window (from /proc), per vehicle.
+- the stand-in's CPU time over the window (from /proc), per vehicle, and the client's.
 
 A count passes with RTF >= 0.99, no late telemetry (at most 0.1 % of gaps, for a shared
-machine) and at least 99.5 % of the expected messages. Run::
+machine) and at least 99.5 % of the expected messages. The load average is printed before
+and after: on a shared machine, a FAIL at low stand-in CPU means it was waiting for the
+core, not saturated. Run::
 
-    python bench/bench_sitl.py --counts 100,250,500,1000,1500,2000 --seconds 10
+    python bench/bench_sitl.py --counts 500,1000,1500,2000,2500 --seconds 10 --warmup 3
 """
 
 from __future__ import annotations
