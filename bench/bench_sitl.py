@@ -14,7 +14,9 @@ ready, and lasts ``--seconds``:
   window divided by the wall time (the sim clock lags when the loop is overloaded);
 - late telemetry: GLOBAL_POSITION_INT gaps longer than two periods (0.2 s at 10 Hz);
 - received/expected GLOBAL_POSITION_INT;
-- the stand-in's CPU time over the window (from /proc), per vehicle, and the client's.
+- the stand-in's CPU time over the window (from /proc), per vehicle, and the client's;
+- how busy core 0 was (/proc/stat): well above the stand-in's own CPU means other
+  processes were running on its core.
 
 A count passes with RTF >= 0.99, no late telemetry (at most 0.1 % of gaps, for a shared
 machine) and at least 99.5 % of the expected messages. The load average is printed before
@@ -66,6 +68,16 @@ GPI_PERIOD = 0.1
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _core_busy(core: int) -> tuple[float, float]:
+    """(busy, total) jiffies of one core so far, from /proc/stat."""
+    for line in Path("/proc/stat").read_text().splitlines():
+        if line.startswith(f"cpu{core} "):
+            v = [int(x) for x in line.split()[1:]]
+            idle = v[3] + v[4]  # idle + iowait
+            return float(sum(v[:8]) - idle), float(sum(v[:8]))
+    return 0.0, 0.0
 
 
 def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
@@ -163,7 +175,7 @@ def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
             raise RuntimeError(f"stand-in exited with {proc.returncode}")
         if not measuring and now >= t_measure:
             measuring = True
-            cpu0 = (_cpu_s(proc.pid), now, os.times())
+            cpu0 = (_cpu_s(proc.pid), now, os.times(), _core_busy(0))
             first_gpi = [None] * n
             gaps = gaps_late = gpi_count = rx = 0
         for fd, _ in poll(max(0.0, min(next_sp, t_end) - now), 4096):
@@ -226,6 +238,7 @@ def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
                     pass
                 seq[i] = (seq[i] + 1) & 0xFF
     t1 = os.times()
+    busy1 = _core_busy(0)
     cpu1 = (_cpu_s(proc.pid), monotonic())
     wall = cpu1[1] - cpu0[1]
     rtfs = [(last_gpi[i][1] - first_gpi[i][1]) / 1000.0 / (last_gpi[i][0] - first_gpi[i][0])
@@ -242,6 +255,7 @@ def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
         "cpu": cpu,
         "cpu_per_vehicle_us": cpu / n * 1e6,
         "client_cpu": (t1.user + t1.system - t0.user - t0.system) / wall,
+        "core0_busy": (busy1[0] - cpu0[3][0]) / max(busy1[1] - cpu0[3][1], 1.0),
         "rx_per_s": rx / wall,
         "bad_crc": bad,
     }
@@ -259,7 +273,7 @@ def main() -> int:
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cores, "
           f"{'stand-in pinned to core 0, client to core 1' if args.pin else 'not pinned'}")
     print(f"{'vehicles':>8} {'RTF min':>8} {'RTF mean':>8} {'late':>7} {'received':>8} {'CPU':>6} "
-          f"{'us CPU/veh/s':>12} {'client CPU':>10} {'client rx/s':>11}  verdict")
+          f"{'us CPU/veh/s':>12} {'client CPU':>10} {'core 0 busy':>11} {'client rx/s':>11}  verdict")
     best = 0
     for n in [int(x) for x in args.counts.split(",")]:
         r = run_count(n, args.seconds, args.warmup, args.pin)
@@ -267,6 +281,7 @@ def main() -> int:
         best = n if ok else best
         print(f"{n:>8} {r['rtf']:>8.4f} {r['rtf_mean']:>8.4f} {r['late'] * 100:>6.2f}% {r['received'] * 100:>7.1f}% "
               f"{r['cpu'] * 100:>5.0f}% {r['cpu_per_vehicle_us']:>12.0f} {r['client_cpu'] * 100:>9.0f}% "
+              f"{r['core0_busy'] * 100:>10.0f}% "
               f"{r['rx_per_s']:>11.0f}  {'ok' if ok else 'FAIL'}", flush=True)
         if r["bad_crc"]:
             print(f"         {r['bad_crc']} GLOBAL_POSITION_INT packets failed the CRC check")
