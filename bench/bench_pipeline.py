@@ -1,6 +1,7 @@
 """Benchmark: pipeline latency from the daemon's tick to SET_POSITION_TARGET_LOCAL_NED at the vehicle.
 
-    /tmp/venv/bin/python bench/bench_pipeline.py --n 10 100 1000 --seconds 5
+    /tmp/venv/bin/python bench/bench_pipeline.py --n 10 100 --seconds 5 --publish keys batch
+    /tmp/venv/bin/python bench/bench_pipeline.py --n 1000 --seconds 5 --publish batch --bridges 2 [--quiet-streams]
 
 For each N, real processes on loopback, each started and stopped by its own PID:
 
@@ -10,13 +11,20 @@ For each N, real processes on loopback, each started and stopped by its own PID:
   ``--tlog``, which stamps every packet it *handles* with ``time.time()`` (in
   ``Simulator._on_datagram``, right after its epoll loop read the datagram: the moment the
   simulated vehicle acts on it, which includes any wait in the stand-in's own busy loop);
-* the bridge (``python -m adapters.cli``), one process for all N vehicles;
+* the bridge (``python -m adapters.cli``), one process for all N vehicles, or with
+  ``--bridges K`` K processes, each given a contiguous slice of the vehicles
+  (``--only-listed --vehicle ID=udpin:HOST:PORT ...``); ``--quiet-streams`` passes the
+  bridge's flag of that name (the stand-in then stops LOCAL_POSITION_NED and ATTITUDE);
 * the daemon: this file run as ``--daemon-child``, which is ``guidance.daemon.GuidanceDaemon``
   on its own client session, ticking at the scenario's 20 Hz exactly as
-  ``swarm-guidance daemon`` does, plus a record of every tick (its wall time ``t``, which
+  ``swarm-guidance daemon`` does, publishing per-UAV ``setpoint/{id}`` keys or, with
+  ``--publish batch``, one SetpointBatch per tick on ``setpoints/{shard}``, plus a record of every tick (its wall time ``t``, which
   is the setpoints' ``t``; ids; setpoints; ``TickResult.state_age_s``; the age of each
   UAV's state since the bridge stamped it). Recording starts on SIGUSR1 and is written on
   SIGTERM; it costs a few array copies per tick.
+
+The bridges' own metrics give ``bridge rx->sent``: Zenoh receipt of a setpoint to its
+``sendto``, per forwarded setpoint (the last 5 s metrics window; the worst bridge).
 
 After every vehicle reports ``flying`` (bring-up time printed), the world's clock starts,
 the bench waits ``--settle`` s, then measures for ``--seconds`` s: CPU of every process
