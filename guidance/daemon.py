@@ -590,6 +590,8 @@ class GuidanceDaemon:
         start = self.clock()
         k = 0
         end = math.inf if duration_s is None else start + duration_s
+        # slots in the run: an overrun of the last tick does not count slots after the end as missed
+        slots = math.inf if duration_s is None else math.ceil(duration_s / self.period - 1e-9)
         while not stop.is_set():
             due = start + k * self.period
             if due >= end:
@@ -602,7 +604,7 @@ class GuidanceDaemon:
             done = self.clock()
             if done > start + k * self.period:
                 self.overruns += 1
-                behind = int((done - start) / self.period) + 1
+                behind = max(k, min(int((done - start) / self.period) + 1, slots))
                 self.missed_ticks += behind - k
                 k = behind
             if done - self._last_metrics >= self.metrics_period_s:

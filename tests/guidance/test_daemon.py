@@ -412,7 +412,8 @@ def test_an_overrunning_tick_is_counted_and_slots_skipped(sessions):
         d.run(threading.Event(), duration_s=0.5)
     assert d.last_counts["own"] == n
     assert d.overruns > 0 and d.missed_ticks > 0
-    assert d.ticks + d.missed_ticks == pytest.approx(250, abs=3)
+    slow = sorted(d._tick_times)[-3:]
+    assert d.ticks + d.missed_ticks == pytest.approx(250, abs=3), (d.ticks, d.missed_ticks, d.overruns, slow)
 
 
 # ----------------------------------------------------------------------------- the per-tick input record
