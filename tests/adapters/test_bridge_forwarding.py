@@ -141,3 +141,85 @@ def test_fresh_setpoint_reaches_the_vehicle_within_a_few_ms(tmp_path, zenoh_rout
         quit_.set()
         status_sub.undeclare()
         session.close()
+
+
+def test_a_setpoint_batch_forwards_every_vehicle_at_once(tmp_path, zenoh_router):
+    """One SetpointBatch (setpoints/{shard}) for 3 vehicles: each value reaches each vehicle within a few ms
+    (a tick-only bridge: 0 to 50 ms), and the bridge's metrics decode, with the forward delay in them."""
+    n = 3
+    port_base = free_udp_base(n)
+    path = write_scenario(tmp_path, n, port_base, extra="[bridge]\nend_action = \"hold\"\nstale_s = 0.5\n")
+    sc = load_scenario(path)
+    ids = sc.uav_ids()
+    keys = wire.Keys(sc.prefix)
+    tlog = str(tmp_path / "sitl.tlog")
+    session = zenoh.open(build_config("client", [zenoh_router], []))
+    phases: dict[int, str] = {}
+    metrics: list[dict] = []
+
+    def on_status(sample) -> None:
+        st = wire.decode(sample.payload.to_bytes(), wire.VehicleStatus)
+        phases[st.id] = st.phase
+
+    def on_metrics(sample) -> None:
+        metrics.append(wire.decode(sample.payload.to_bytes(), wire.Metrics).values)  # raises on a bad payload
+
+    subs = [session.declare_subscriber(keys.status("*"), on_status),
+            session.declare_subscriber(keys.metrics("bridge", "*"), on_metrics)]
+    pub = session.declare_publisher(keys.setpoint_batch("test"))
+    quit_ = threading.Event()
+    sent: list[tuple[float, float]] = []
+    measuring = threading.Event()
+
+    def feed() -> None:
+        k = 0
+        while not quit_.wait(0.037):
+            k += 1
+            vx = 0.2 + 0.001 * (k % 500)
+            t = time.time()
+            pub.put(wire.encode(wire.SetpointBatch(t=t, ids=list(ids), vx=[vx + 0.0001 * j for j in range(n)],
+                                                   vy=[0.0] * n, branch=[0] * n, input_age_s=[0.0] * n)))
+            if measuring.is_set():
+                sent.append((t, vx))
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    try:
+        with sitl_process(str(path), count=n, port_base=port_base, args=["--tlog", tlog]) as sitl, \
+                BridgeProcess(path, [zenoh_router], ["--mode", "client"]) as bridge:
+            feeder.start()
+            end = time.monotonic() + 40
+            while time.monotonic() < end and not all(phases.get(u) == "flying" for u in ids):
+                assert bridge.alive(), bridge.log_text()[-3000:]
+                time.sleep(0.05)
+            assert all(phases.get(u) == "flying" for u in ids), (phases, bridge.log_text()[-3000:])
+            measuring.set()
+            time.sleep(1.5)
+            measuring.clear()
+            end = time.monotonic() + 8
+            while time.monotonic() < end and not any("forward_delay_ms_p50" in m for m in metrics):
+                time.sleep(0.1)
+            quit_.set()
+            feeder.join(2.0)
+            assert bridge.stop(timeout=20.0) == 0, bridge.log_text()[-3000:]
+            sitl.stop()
+            sysids = [sitl.sysid(j) for j in range(n)]
+        arr = _arrivals(tlog)
+        lat = []
+        for t_put, vx in sent:
+            for j in range(n):
+                first = [s for s, sys_, x, _ in arr
+                         if sys_ == sysids[j] and s >= t_put - 0.002 and abs(x - (vx + 0.0001 * j)) < 2e-5]
+                lat.append(first[0] - t_put if first else np.inf)
+        lat_ms = np.array(lat) * 1e3
+        text = f"latency ms: median {np.median(lat_ms):.2f}, all {np.round(lat_ms, 1).tolist()}"
+        assert len(sent) >= 20 and np.isfinite(lat_ms).sum() >= len(lat) - n, text
+        assert float(np.median(lat_ms)) < 5.0 and float(np.percentile(lat_ms, 80)) < 10.0, text
+        with_delay = [m for m in metrics if "forward_delay_ms_p50" in m]
+        assert with_delay, metrics
+        assert 0.0 <= with_delay[-1]["forward_delay_ms_p50"] <= with_delay[-1]["forward_delay_ms_p99"] < 1000.0
+        assert with_delay[-1]["setpoints_forwarded"] > 0
+    finally:
+        quit_.set()
+        for s in subs:
+            s.undeclare()
+        session.close()
