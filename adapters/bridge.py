@@ -126,6 +126,7 @@ class VehicleBridge:
         self._pending: Pending | None = None
         self._attempt = 0
         self._attempt_t = 0.0
+        self._offboard_tries = 0  # re-entries into pre_offboard after a refused OFFBOARD/GUIDED
         self._last_result = ""
         self._step = ""
         self._next_status = 0.0
@@ -325,8 +326,16 @@ class VehicleBridge:
         t = self.link.telem
         r = self._command(now, self.link.start_external, t.external, f"enter {'GUIDED' if t.autopilot == 'ardupilot' else 'OFFBOARD'}")
         if r == "ok":
+            self._offboard_tries = 0
             self._sp_base = now
             self._fly_or_hover(now)
+        elif r and self._offboard_tries < self.cfg.offboard_retries:
+            # PX4 refuses OFFBOARD when the setpoint stream had a gap (a stalled tick with
+            # hundreds of vehicles is enough): stream again for pre_offboard_s, then retry.
+            self._offboard_tries += 1
+            self.log.warning("uav %d: %s; streaming again before retry %d of %d", self.id, r,
+                             self._offboard_tries, self.cfg.offboard_retries)
+            self.lc.to("pre_offboard", f"retry {self._offboard_tries} after: {r}")
         elif r:
             self.lc.to("error", r)
 

@@ -308,6 +308,7 @@ class Bridge(_Section):
     command_timeout_s: Positive = 3.0  # a mode or arm change not seen in the heartbeat this long: retry
     command_attempts: PositiveInt = 3  # bounded retries of arm, takeoff and mode changes
     pre_offboard_s: Positive = 1.0  # setpoints streamed before the switch to OFFBOARD/GUIDED
+    offboard_retries: Annotated[int, msgspec.Meta(ge=0)] = 3  # refused switches retried after streaming again
     stop_hover_s: NonNegative = 1.0  # on SIGINT/SIGTERM: hover this long before end_action
     stop_timeout_s: Positive = 30.0  # on stop: wait this long for acknowledgements (and touchdown for land)
     altitude_kp: Positive = 1.0  # altitude hold: vz = -kp (target - altitude), 1/s
