@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import logging
 import signal
 import threading
@@ -87,25 +86,9 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m adapters.cli [-v] SCENARIO ...``: the bridge alone, without the other subcommands."""
-    from guidance.cli import setup_logging
-    from guidance.scenario import ScenarioError
+    from guidance.cli import main_for
 
-    parser = argparse.ArgumentParser(prog="swarm-guidance-bridge")
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    parser.add_argument("-q", "--quiet", action="store_true")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    argv = list(argv if argv is not None else sys.argv[1:])
-    lead = 0
-    while lead < len(argv) and argv[lead] in ("-v", "-vv", "--verbose", "-q", "--quiet"):
-        lead += 1
-    args = parser.parse_args(argv[:lead] + ["bridge"] + argv[lead:])
-    setup_logging(args.verbose, args.quiet)
-    try:
-        return int(args.func(args) or 0)
-    except ScenarioError as exc:
-        print(f"swarm-guidance bridge: {exc}", file=sys.stderr)
-        return 2
+    return main_for("adapters.cli", "bridge", argv)
 
 
 if __name__ == "__main__":

@@ -168,7 +168,7 @@ class PymavlinkLink(Link):
     def _pump_udp(self) -> None:
         """Read datagrams off the UDP socket and decode only what ``_handle`` acts on (bounded)."""
         conn = self.conn
-        sock, mav = conn.port, conn.mav
+        sock = conn.port
         wanted, skipped, quiet = _WANTED, 0, self.quiet_streams
         for _ in range(1000):
             try:

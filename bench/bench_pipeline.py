@@ -251,7 +251,7 @@ def match(rec: dict, arrivals: np.ndarray, rot: np.ndarray, sysids: np.ndarray, 
     m = rot[idx]  # (F, 2, 2)
     exp = np.einsum("fij,fj->fi", m, sp).astype(np.float32).astype(np.float64)
     order = np.lexsort((t_flat, idx))
-    idx_s, t_s, exp_s, tick_s = idx[order], t_flat[order], exp[order], tick_of[order]
+    idx_s, t_s, exp_s = idx[order], t_flat[order], exp[order]
     n_veh = rot.shape[0]
     starts = np.searchsorted(idx_s, np.arange(n_veh + 1))
     a_t, a_sys, a_v = arrivals[:, 0], arrivals[:, 1].astype(np.int64), arrivals[:, 2:4]

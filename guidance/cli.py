@@ -46,7 +46,29 @@ def setup_logging(verbose: int, quiet: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    return _run(build_parser(), argv)
+
+
+def main_for(module: str, command: str, argv: list[str] | None = None) -> int:
+    """``python -m MODULE ...``: one subcommand alone, without importing the others.
+
+    The flags are those of ``swarm-guidance COMMAND``; ``-v``/``-q`` may come first. The
+    stand-in, bridge and daemon helpers run their children this way, so that a broken
+    module elsewhere cannot stop them.
+    """
+    parser = argparse.ArgumentParser(prog=f"swarm-guidance {command}")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("-q", "--quiet", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+    importlib.import_module(module).register(sub)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    lead = 0
+    while lead < len(argv) and argv[lead] in ("-v", "-vv", "--verbose", "-q", "--quiet"):
+        lead += 1
+    return _run(parser, argv[:lead] + [command] + argv[lead:])
+
+
+def _run(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args.verbose, args.quiet)
     from guidance.scenario import ScenarioError

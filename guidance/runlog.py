@@ -24,7 +24,7 @@ import json
 import logging
 import struct
 import time
-from collections.abc import Iterator
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import sys
 import threading
 import time
 
@@ -159,23 +158,10 @@ def _pid() -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m sitl.cli SCENARIO ...``: the sitl command alone (used by sitl.testing)."""
-    from guidance.cli import setup_logging
+    from guidance.cli import main_for
 
-    parser = argparse.ArgumentParser(prog="swarm-guidance")
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    parser.add_argument("-q", "--quiet", action="store_true")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    argv = list(sys.argv[1:] if argv is None else argv)
-    head = [a for a in argv if a in ("-q", "--quiet", "-v", "-vv", "--verbose")]
-    args = parser.parse_args([*head, "sitl", *[a for a in argv if a not in head]])
-    setup_logging(args.verbose, args.quiet)
-    try:
-        return int(args.func(args) or 0)
-    except ScenarioError as exc:
-        print(f"swarm-guidance sitl: {exc}", file=sys.stderr)
-        return 2
+    return main_for("sitl.cli", "sitl", argv)
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from guidance.frames import GeoOrigin
 from guidance.motion import build_trajectory
 from guidance.scenario import TrackMotion, load_scenario
-from guidance.tracks import GAP_FACTOR, RawTrack, TrackError, clean_samples, differentiate, load_track
+from guidance.tracks import RawTrack, TrackError, clean_samples, differentiate, load_track
 
 sys.path.insert(0, str(Path(__file__).parent))
 from trackfiles import ORIGIN, circle_truth, geodetic, write_dataflash, write_tlog, write_ulog  # noqa: E402

@@ -10,7 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 
 from guidance.scenario import load_scenario
 from guidance.up import LocalStack

@@ -6,7 +6,6 @@ import math
 import time
 
 import numpy as np
-import pytest
 from pymavlink import mavutil
 
 from guidance.frames import GeoOrigin, geodetic_to_swarm
