@@ -10,42 +10,17 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from guidance.ports import free_udp_base, free_udp_port
+
 __all__ = ["BridgeProcess", "free_udp_base", "free_udp_port"]
 
 
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port free right now on ``host``."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def free_udp_base(n: int, host: str = "127.0.0.1", tries: int = 50) -> int:
-    """The first of ``n`` consecutive UDP ports that are all free right now."""
-    for _ in range(tries):
-        base = free_udp_port(host)
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for p in range(base, base + n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind((host, p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no block of {n} free UDP ports found on {host}")
 
 
 class BridgeProcess:

@@ -40,7 +40,8 @@ import zenoh
 from guidance import wire
 from guidance.analysis import clearances, pairwise_min
 from guidance.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
-from guidance.zenoh_session import free_tcp_port, router_config
+from guidance.ports import free_tcp_port, free_udp_base
+from guidance.zenoh_session import router_config
 
 log = logging.getLogger("guidance.up")
 
@@ -209,12 +210,6 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "guidance.cli", *args]
 
 
-def _free_udp_base(n: int) -> int:
-    from sitl.testing import free_udp_base
-
-    return free_udp_base(n)
-
-
 class LocalStack:
     """The parts of one local run: a router in this process, and record, sitl, daemon, bridge.
 
@@ -232,7 +227,7 @@ class LocalStack:
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         zenoh_args = ["--mode", "client", "--connect", self.endpoint]
         scenario_arg, count = sc.path, ["--count", str(sc.count)]
-        self.udp_base = _free_udp_base(sc.count)
+        self.udp_base = free_udp_base(sc.count)
         vehicles = []
         for i, uid in enumerate(sc.uav_ids()):
             vehicles += ["--vehicle", f"{uid}=udpin:127.0.0.1:{self.udp_base + i}"]

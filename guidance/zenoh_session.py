@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 from pathlib import Path
 from typing import Any
 
 import zenoh
+
+from guidance.ports import free_tcp_port
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -98,13 +99,6 @@ def router_config(listen: list[str]) -> zenoh.Config:
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     return cfg
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free right now on ``host`` (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def open_session(cfg: zenoh.Config) -> zenoh.Session:
