@@ -25,7 +25,6 @@ import argparse
 import collections
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ import zenoh
 
 from guidance import wire
 from guidance.runlog import RunLogWriter
+from guidance.signals import stop_on_signals
 from guidance.zenoh_session import add_zenoh_arguments, config_from_args
 
 __all__ = ["Recorder", "register", "cmd_record", "LIVELINESS_PUT", "LIVELINESS_DELETE", "sender_time"]
@@ -196,14 +196,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         meta.update(scenario=scenario.name, scenario_path=scenario.path,
                     scenario_toml=Path(scenario.path).read_text() if scenario.path else "")
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("%s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with stop_on_signals(log) as stop:
         try:
             session = zenoh.open(config_from_args(args, scenario))
         except zenoh.ZError as exc:
@@ -228,9 +221,6 @@ def cmd_record(args: argparse.Namespace) -> int:
             n = rec.stop()
         finally:
             session.close()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
     if rec.error is not None:
         print(f"swarm-guidance record: {out}: {rec.error}", file=sys.stderr)
         return 1

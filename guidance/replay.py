@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -35,6 +34,7 @@ import zenoh
 
 from guidance import wire
 from guidance.runlog import LogSample, RunLog, RunLogError, read_run_log
+from guidance.signals import stop_on_signals
 from guidance.zenoh_session import add_zenoh_arguments, config_from_args
 
 __all__ = ["ReplayItem", "plan_replay", "replay", "ReplayStats", "register", "cmd_replay", "parse_only"]
@@ -217,14 +217,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not items:
         print(f"{name}: {args.run_log}: nothing to replay (no sample matches the selection)", file=sys.stderr)
         return 1
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("%s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with stop_on_signals(log) as stop:
         try:
             session = zenoh.open(config_from_args(args))
         except zenoh.ZError as exc:
@@ -236,9 +229,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
             stats = replay(session, items, args.speed, stop, args.restamp, wait_matching_s=args.wait_matching)
         finally:
             session.close()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
     log.info("replayed %d of %d samples in %.2f s (latest put %.1f ms after its time)%s", stats.put, len(items),
              stats.duration_s, stats.max_late_s * 1e3, ", stopped early" if stats.stopped else "")
     return 0

@@ -8,12 +8,12 @@ the routers to each other with ``--connect`` (see docs/zenoh.md).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
-import signal
-import threading
 
 import zenoh
 
+from guidance.signals import stop_on_signals
 from guidance.zenoh_session import DEFAULT_ENDPOINT, router_config
 
 log = logging.getLogger("guidance.router")
@@ -32,13 +32,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     listen = args.listen or [DEFAULT_ENDPOINT]
     cfg = router_config(listen)
     if args.connect:
-        import json
-
         cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with zenoh.open(cfg) as session:
+    with stop_on_signals(log) as stop, zenoh.open(cfg) as session:
         log.info("Zenoh router %s listening on %s", session.zid(), ", ".join(listen))
         print(f"router listening on {', '.join(listen)}", flush=True)
         stop.wait()

@@ -40,6 +40,7 @@ import zenoh
 from guidance import wire
 from guidance.analysis import clearances, pairwise_min
 from guidance.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from guidance.signals import stop_on_signals
 from guidance.ports import free_tcp_port, free_udp_base
 from guidance.zenoh_session import router_config
 
@@ -308,22 +309,13 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     sc = load_scenario(args.scenario, count=args.count)
     stack = LocalStack(sc, Path(args.out or f"runs/{sc.name}-up"), args.autopilot, args.backend, args.speed_up)
-    stop = threading.Event()
-    interrupted: list[int] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        interrupted.append(signum)
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     failure: str | None = None
-    try:
-        stack.start()
-        failure = _supervise(stack.parts, stack.view, sc, stop, args)
-    finally:
-        stack.shutdown()
-        for s, handler in old.items():
-            signal.signal(s, handler)
+    with stop_on_signals(log) as stop:
+        try:
+            stack.start()
+            failure = _supervise(stack.parts, stack.view, sc, stop, args)
+        finally:
+            stack.shutdown()
     crashed = stack.crashed()
     if crashed and failure is None:
         failure = f"{', '.join(crashed)} exited with an error"
@@ -333,7 +325,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         failure = failure or f"no usable run log: {exc}"
     summary["failure"] = failure
-    summary["interrupted"] = bool(interrupted)
+    summary["interrupted"] = stop.is_set()
     (stack.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.json:
         print(json.dumps(summary))

@@ -1,0 +1,33 @@
+"""A controlled stop on SIGINT and SIGTERM, shared by every long-running command."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+__all__ = ["stop_on_signals"]
+
+
+@contextmanager
+def stop_on_signals(log: logging.Logger | None = None) -> Iterator[threading.Event]:
+    """An event that SIGINT or SIGTERM sets while inside; the old handlers return after.
+
+    The command's loop watches the event and winds down in order (flush, land, close the
+    session) instead of dying in the middle of it.
+    """
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        if log is not None:
+            log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
