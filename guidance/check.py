@@ -376,7 +376,8 @@ def _evaluate(inputs: _Inputs, params: law.LawParams) -> tuple[dict[int, tuple[f
             for i, uid in enumerate(ids)}, False
 
 
-def _recompute(when: float, params: law.LawParams, c: _Collected, g: Guidance) -> tuple[dict[int, tuple[float, float, int]], bool]:
+def _recompute(when: float, params: law.LawParams, c: _Collected,
+               g: Guidance) -> tuple[dict[int, tuple[float, float, int]], bool]:
     return _evaluate(_inputs_at(when, c, g), params)
 
 

@@ -448,7 +448,8 @@ def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndar
     ok = vx.shape == vy.shape == input_age_s.shape == (n,) and (
         n == 0 or (np.isfinite(input_age_s).all() and np.abs(vx).max() <= MAX_SPEED_MPS
                    and np.abs(vy).max() <= MAX_SPEED_MPS))  # numpy max propagates NaN
-    for name, a, limit in (("vx", vx, MAX_SPEED_MPS), ("vy", vy, MAX_SPEED_MPS), ("input_age_s", input_age_s, math.inf)):
+    columns = (("vx", vx, MAX_SPEED_MPS), ("vy", vy, MAX_SPEED_MPS), ("input_age_s", input_age_s, math.inf))
+    for name, a, limit in columns:
         if ok:
             break  # (NaN fails the <= above, so a non-finite speed is caught here, with its reason)
         if len(a) != n:

@@ -442,8 +442,9 @@ def test_tick_inputs_name_the_samples_each_tick_used(sessions):
             vz=[0.0] * 5)))
 
     def put_obstacle(name: str, stamp: float) -> None:
-        net.put(keys.obstacle(name), wire.encode(wire.ObstacleState(t=stamp, name=name, x=0.5, y=0.5 if name == "a" else -2,
-                                                                     vx=-1.0, vy=0.0, radius=0.2)))
+        y = 0.5 if name == "a" else -2.0
+        net.put(keys.obstacle(name), wire.encode(wire.ObstacleState(t=stamp, name=name, x=0.5, y=y, vx=-1.0, vy=0.0,
+                                                                     radius=0.2)))
 
     with GuidanceDaemon(sc, sessions(), uav_ids=[1, 2, 10], clock=clock, claim_timeout_s=0.2) as d:
         put_state(1, 4000.1, 0.0)
