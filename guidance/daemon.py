@@ -256,6 +256,8 @@ class GuidanceDaemon:
         self._dropped_uavs: set[int] = set()
         self._expired_obstacles: set[str] = set()
         self._hold_reason = ""
+        # The world's clock (latest WorldStatus and its receipt time), if a world publishes one.
+        self._world: tuple[float, wire.WorldStatus] | None = None
         # counters
         self.ticks = 0
         self.overruns = 0
@@ -285,6 +287,7 @@ class GuidanceDaemon:
         self._handles.append(s.declare_subscriber(k.state_batch("*"), self.inputs.on_batch))
         self._handles.append(s.declare_subscriber(k.target, self.inputs.on_target))
         self._handles.append(s.declare_subscriber(k.obstacle("*"), self.inputs.on_obstacle))
+        self._handles.append(s.declare_subscriber(k.world, self._on_world))
         block = zenoh.CongestionControl.BLOCK  # DROP, the default, loses samples silently
         if self.publish in ("batch", "both"):
             self._batch_pub = s.declare_publisher(
@@ -322,6 +325,28 @@ class GuidanceDaemon:
         self.close()
 
     # ------------------------------------------------------------------ claims
+    def _on_world(self, sample: zenoh.Sample) -> None:
+        """Keep the world's latest clock (a few tens of small messages a second: decoded here)."""
+        try:
+            status = wire.decode(sample.payload.to_bytes(), wire.WorldStatus)
+        except wire.WireError as exc:
+            self.inputs.dropped[exc.reason] += 1
+            return
+        self._world = (self.clock(), status)
+
+    def _world_hold(self, now: float) -> str:
+        """Why the world's clock says to hold ('' to fly): held before its start, or over."""
+        if self._world is None:
+            return ""
+        rx, status = self._world
+        if status.running or now - rx > self.target_stale_s:
+            return ""
+        if status.st <= 0.0:
+            # The world holds the target at t = 0 until every UAV flies: a UAV that is up
+            # early must not chase it meanwhile, or the live run starts ahead of simulate.
+            return "scenario clock not started (the world holds t = 0 until every UAV flies)"
+        return f"scenario over (the world stopped at t = {status.st:g} s)"
+
     def _on_claim_query(self, query: zenoh.Query) -> None:
         query.reply(claim_key(self.keys, self.shard), msgspec.json.encode(self.claim), encoding="application/json")
 
@@ -418,6 +443,8 @@ class GuidanceDaemon:
             reason = "no target received yet"
         elif now - tgt.rx > self.target_stale_s:
             reason = f"target stale: last sample {now - tgt.rx:.2f} s ago (> target_stale_s {self.target_stale_s:g} s)"
+        else:
+            reason = self._world_hold(now)
         own_ids = law_ids[own]
         if own_ids.shape[0] < 2 or bool((own_ids[1:] > own_ids[:-1]).all()):
             order = slice(None)  # already ascending (the usual case: slots follow the ids): no sort, no copy

@@ -507,3 +507,39 @@ def test_tick_inputs_can_be_turned_off(sessions):
                 time.sleep(0.2)
                 assert got == []
     sub.undeclare()
+
+
+def test_world_clock_held_or_over_means_hold(sessions):
+    """While the world holds t = 0 (waiting for every UAV to fly), or after it stopped,
+    the daemon commands zero velocity, so an early UAV does not chase the held target."""
+    sc = scenario_for_test()
+    keys = wire.Keys(sc.prefix)
+    net = sessions()
+    world, out = World(net, keys), Collector(net, keys)
+    clock = SettableClock()
+
+    def world_clock(st: float, running: bool) -> None:
+        net.put(keys.world, wire.encode(wire.WorldStatus(t=time.time(), st=st, running=running, duration_s=8.0)))
+
+    with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
+        ids = [1, 2, 3]
+        pos, vel = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]]), np.zeros((3, 2))
+        world.states(ids, pos, vel)
+        world.target(-1.0, 0.0, 0.0, 1.0)
+        world_clock(0.0, False)
+        wait_until(lambda: received(d) == 4 and d._world is not None, what="inputs and the world clock")
+        r = d.tick_once()
+        got = out.wait_tick(r.t, ids)
+        assert all((sp.branch, sp.vx, sp.vy) == ("hold", 0.0, 0.0) for sp in got.values())
+        assert "not started" in got[1].reason
+        world_clock(0.05, True)
+        wait_until(lambda: d._world[1].running, what="the clock running")
+        r = d.tick_once()
+        got = out.wait_tick(r.t, ids)
+        expected = law.evaluate(pos, np.array([-1.0, 0.0]), np.array([0.0, 1.0]), None, sc.law_params)
+        assert [(got[i].vx, got[i].vy) for i in ids] == [tuple(u) for u in expected.setpoints.tolist()]
+        world_clock(8.0, False)
+        wait_until(lambda: not d._world[1].running, what="the clock stopped")
+        r = d.tick_once()
+        got = out.wait_tick(r.t, ids)
+        assert all(sp.branch == "hold" for sp in got.values()) and "over" in got[1].reason
