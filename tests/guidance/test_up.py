@@ -53,6 +53,13 @@ def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path) -> None:
     # Every vehicle landed in the ordered stop.
     bridge_log = (tmp_path / "run" / "bridge.log").read_text()
     assert bridge_log.count("-> landed") == 3, bridge_log[-2000:]
+    # Regression by replay: the recorded live run's setpoints recomputed from its recorded
+    # inputs agree to numerical precision, every tick from the daemon's own input record.
+    chk = subprocess.run([sys.executable, "-m", "guidance.cli", "-q", "check", str(tmp_path / "run" / "run.mcap"),
+                          "--json"], capture_output=True, text=True, timeout=120)
+    c = json.loads(chk.stdout)
+    assert chk.returncode == 0 and c["agrees"] and c["differences"] == 0, c
+    assert c["max_diff_mps"] <= 1e-9 and c["ticks"] > 100 and c["exact_ticks"] == c["ticks"], c
 
 
 def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
