@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 def main_for(module: str, command: str, argv: list[str] | None = None) -> int:
     """``python -m MODULE ...``: one subcommand alone, without importing the others.
 
-    The flags are those of ``swarm-guidance COMMAND``; ``-v``/``-q`` may come first. The
+    The flags are those of ``swarm-guidance COMMAND``; ``-v``/``-q`` may stand anywhere. The
     stand-in, bridge and daemon helpers run their children this way, so that a broken
     module elsewhere cannot stop them.
     """
@@ -62,10 +62,9 @@ def main_for(module: str, command: str, argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     importlib.import_module(module).register(sub)
     argv = list(sys.argv[1:] if argv is None else argv)
-    lead = 0
-    while lead < len(argv) and argv[lead] in ("-v", "-vv", "--verbose", "-q", "--quiet"):
-        lead += 1
-    return _run(parser, argv[:lead] + [command] + argv[lead:])
+    flags = ("-v", "-vv", "--verbose", "-q", "--quiet")
+    logging_flags = [a for a in argv if a in flags]  # accepted anywhere, as the helpers pass them
+    return _run(parser, [*logging_flags, command, *(a for a in argv if a not in flags)])
 
 
 def _run(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
