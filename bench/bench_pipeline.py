@@ -116,38 +116,16 @@ takeoff_timeout_s = 300.0
 """
 
 
-def port_block(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:
-    """The first of n consecutive free UDP ports *below* the kernel's ephemeral range.
+def port_block(n: int, host: str = "127.0.0.1") -> int:
+    """n consecutive free UDP ports outside the kernel's ephemeral range.
 
     The stand-in binds one ephemeral port per vehicle before the bridge opens its udpin
-    ports; a block inside the ephemeral range (what ``free_udp_base`` returns) can then be
-    taken from under the bridge (seen at N = 100: one vehicle never connected).
+    ports; a block inside the ephemeral range can be taken from under the bridge (seen at
+    N = 100: one vehicle never connected). ``guidance.ports.free_udp_base`` avoids it.
     """
-    import random
-    import socket
+    from guidance.ports import free_udp_base
 
-    try:
-        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = 32768
-    hi = low - n
-    if hi <= 10000:
-        raise RuntimeError(f"no room for {n} ports below the ephemeral range ({low})")
-    for _ in range(tries):
-        base = random.randint(10000, hi)
-        socks = []
-        try:
-            for port in range(base, base + n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind((host, port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no block of {n} free UDP ports below {low}")
+    return free_udp_base(n, host)
 
 
 def cpu_seconds(pid: int) -> float:
