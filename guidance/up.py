@@ -75,7 +75,6 @@ class Part:
     argv: list[str]
     log_path: Path
     proc: subprocess.Popen | None = None
-    expected_exit: bool = False
 
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -91,7 +90,6 @@ class Part:
         """SIGTERM (a controlled stop), then SIGKILL after ``timeout_s``; only our own PID."""
         if self.proc is None:
             return None
-        self.expected_exit = True
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -112,6 +110,14 @@ class Part:
             return ""
 
 
+def _decoded(sample: zenoh.Sample, kind: type):  # noqa: ANN202 - a wire payload or None
+    """The sample's payload decoded as ``kind``; None if malformed (the status view skips it)."""
+    try:
+        return wire.decode(sample.payload.to_bytes(), kind)
+    except wire.WireError:
+        return None
+
+
 @dataclass
 class LiveView:
     """What the status line shows, fed by Zenoh callbacks that only store the latest sample."""
@@ -130,50 +136,43 @@ class LiveView:
     min_sep: float = math.inf
     min_clear: float = math.inf
     mean_dist: float | None = None
-    lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_status(self, s: zenoh.Sample) -> None:
-        try:
-            m = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
-        except wire.WireError:
+        m = _decoded(s, wire.VehicleStatus)
+        if m is None:
             return
         if self.phases.get(m.id) != m.phase:
             self.phase_history.setdefault(m.id, []).append(m.phase)
         self.phases[m.id] = m.phase
 
     def on_state(self, s: zenoh.Sample) -> None:
-        try:
-            m = wire.decode(s.payload.to_bytes(), wire.UavState)
-        except wire.WireError:
+        m = _decoded(s, wire.UavState)
+        if m is None:
             return
         self.states[m.id] = (m.x, m.y)
 
     def on_target(self, s: zenoh.Sample) -> None:
-        try:
-            m = wire.decode(s.payload.to_bytes(), wire.Target)
-        except wire.WireError:
+        m = _decoded(s, wire.Target)
+        if m is None:
             return
         self.target = (m.x, m.y)
 
     def on_obstacle(self, s: zenoh.Sample) -> None:
-        try:
-            m = wire.decode(s.payload.to_bytes(), wire.ObstacleState)
-        except wire.WireError:
+        m = _decoded(s, wire.ObstacleState)
+        if m is None:
             return
         self.obstacles[m.name] = (m.x, m.y, m.vx, m.vy, m.radius)
 
     def on_world(self, s: zenoh.Sample) -> None:
-        try:
-            m = wire.decode(s.payload.to_bytes(), wire.WorldStatus)
-        except wire.WireError:
+        m = _decoded(s, wire.WorldStatus)
+        if m is None:
             return
         self.world_st, self.world_running = m.st, m.running
         self.world_started = self.world_started or m.running
 
     def on_metrics(self, s: zenoh.Sample) -> None:
-        try:
-            m = wire.decode(s.payload.to_bytes(), wire.Metrics)
-        except wire.WireError:
+        m = _decoded(s, wire.Metrics)
+        if m is None:
             return
         if m.part == "guidance":
             p50, p99 = m.values.get("tick_p50_s"), m.values.get("tick_p99_s")
