@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,8 +22,7 @@ from guidance.runlog import RunLogWriter, read_run_log
 from guidance.scenario import load_scenario
 from guidance.simulate import simulate, write_run_log
 
-sys.path.insert(0, str(Path(__file__).parent))
-from zenohtest import cli_argv, client, router, wait_matching  # noqa: E402
+from .zenohtest import cli_argv, client, router, wait_matching
 
 
 def _short(name: str, duration: float):  # noqa: ANN202

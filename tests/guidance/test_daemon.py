@@ -16,24 +16,22 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from guidance import law, wire
 from guidance.daemon import ClaimConflict, GuidanceDaemon, format_uav_spec, parse_uav_spec
 from guidance.scenario import load_scenario
-from guidance.zenoh_session import build_config, free_tcp_port, router_config
+from guidance.zenoh_session import build_config
+
+from .zenohtest import router
 
 
 # ----------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def endpoint():
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    router = zenoh.open(router_config([ep]))
-    try:
+    with router() as ep:
         yield ep
-    finally:
-        router.close()
 
 
 @pytest.fixture
@@ -187,7 +185,6 @@ def test_shard_uses_neighbours_outside_it_and_batched_states(sessions):
     with GuidanceDaemon(sc, sessions(), uav_ids=[1, 2], clock=clock, claim_timeout_s=0.2) as d:
         # UAV 3 (not in the shard) is 0.1 m from UAV 2: it must push UAV 2 away.
         pos = np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.1]])
-        vel = np.zeros((3, 2))
         net.put(keys.state_batch("bridge-a"), wire.encode(wire.StateBatch(
             t=time.time(), ids=[1, 2, 3], x=pos[:, 0].tolist(), y=pos[:, 1].tolist(), z=[0.0] * 3,
             vx=[0.0] * 3, vy=[0.0] * 3, vz=[0.0] * 3)))

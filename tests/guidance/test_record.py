@@ -7,7 +7,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,8 +17,7 @@ from guidance import cli, wire
 from guidance.record import Recorder, sender_time
 from guidance.runlog import RunLogWriter, read_run_log
 
-sys.path.insert(0, str(Path(__file__).parent))
-from zenohtest import cli_argv, client, router, wait_matching  # noqa: E402
+from .zenohtest import cli_argv, client, router, wait_matching
 
 PREFIX = "swarm/rec-test"
 KEYS = wire.Keys(PREFIX)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -15,8 +14,7 @@ from guidance import wire
 from guidance.replay import parse_only, plan_replay, replay
 from guidance.runlog import RunLogWriter, read_run_log
 
-sys.path.insert(0, str(Path(__file__).parent))
-from zenohtest import cli_argv, client, router  # noqa: E402
+from .zenohtest import cli_argv, client, router
 
 PREFIX = "swarm/rp"
 KEYS = wire.Keys(PREFIX)
