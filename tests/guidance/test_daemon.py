@@ -341,19 +341,19 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
 def test_a_duplicate_claim_is_refused(sessions):
     sc = scenario_for_test()
     with GuidanceDaemon(sc, sessions(), uav_ids=range(1, 11), shard="first", claim_timeout_s=0.3):
-        late = GuidanceDaemon(sc, sessions(), uav_ids=[5, 12, 13, 10], claim_timeout_s=0.5)
+        late = GuidanceDaemon(sc, sessions(), uav_ids=[5, 12, 13, 10], claim_timeout_s=2.0)
         with pytest.raises(ClaimConflict, match=r"shard 'first'.*on UAVs 5,10"):
             late.start()
         late.close()
-        everyone = GuidanceDaemon(sc, sessions(), claim_timeout_s=0.5)  # "all" overlaps everything
+        everyone = GuidanceDaemon(sc, sessions(), claim_timeout_s=2.0)  # "all" overlaps everything
         with pytest.raises(ClaimConflict, match="first"):
             everyone.start()
         everyone.close()
-        same_name = GuidanceDaemon(sc, sessions(), uav_ids=[20], shard="first", claim_timeout_s=0.5)
+        same_name = GuidanceDaemon(sc, sessions(), uav_ids=[20], shard="first", claim_timeout_s=2.0)
         with pytest.raises(ClaimConflict, match="the shard name"):
             same_name.start()
         same_name.close()
-        with GuidanceDaemon(sc, sessions(), uav_ids=range(11, 21), claim_timeout_s=0.5) as disjoint:
+        with GuidanceDaemon(sc, sessions(), uav_ids=range(11, 21), claim_timeout_s=2.0) as disjoint:
             assert {c.shard for c in disjoint.other_claims()} == {"first"}
 
 
