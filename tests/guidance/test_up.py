@@ -45,7 +45,8 @@ def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert s["passed"] is True and s["failure"] is None
     assert s["min_separation_m"] > 0 and s["min_clearance_m"] > 0  # no collision, never inside the obstacle
-    assert min(s["final_distance_m"]) < 0.1  # one agent is at the target at the end
+    assert s["capture_time_s"] is not None and s["capture_time_s"] < 2.0  # an agent catches the target
+    assert min(s["final_distance_m"]) < 0.2  # and at the end the closest is within r of it
     assert len(pids) == 4  # record, sitl, daemon, bridge
     assert not [p for p in pids if _alive(p)]
     for name in ("run.mcap", "plot.png", "summary.json", "bridge.log", "daemon.log", "sitl.log"):
