@@ -22,13 +22,9 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.proc import cpu_seconds  # noqa: E402
 from guidance.zenoh_session import free_tcp_port, router_config  # noqa: E402
 from tests.adapters.stack import Stack  # noqa: E402
-
-
-def process_cpu_s(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().split(")")[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def measure(n: int, seconds: float) -> dict:
@@ -42,9 +38,9 @@ def measure(n: int, seconds: float) -> dict:
             for i in st.ids:
                 st.cmd[i] = (0.3, 0.1)
             pid = st.bridge.pid
-            c0, n0, t0 = process_cpu_s(pid), st.sim.stats["setpoints"], time.monotonic()
+            c0, n0, t0 = cpu_seconds(pid), st.sim.stats["setpoints"], time.monotonic()
             time.sleep(seconds)
-            c1, n1, t1 = process_cpu_s(pid), st.sim.stats["setpoints"], time.monotonic()
+            c1, n1, t1 = cpu_seconds(pid), st.sim.stats["setpoints"], time.monotonic()
         finally:
             st.close()
         metrics = re.findall(r"metrics: (.*)", st.bridge.log_text())

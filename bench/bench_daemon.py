@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.proc import cpu_seconds  # noqa: E402
 from guidance import wire  # noqa: E402
 from guidance.daemon_process import DaemonProcess  # noqa: E402
 from guidance.scenario import load_scenario  # noqa: E402
@@ -52,12 +52,6 @@ class _Ids(msgspec.Struct):
 
 
 _ids_only = msgspec.json.Decoder(_Ids)
-TICKS_PER_S = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
 
 
 def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float,

@@ -70,7 +70,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+from bench.proc import cpu_seconds  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 
 SCENARIO = """
@@ -126,11 +127,6 @@ def port_block(n: int, host: str = "127.0.0.1") -> int:
     from guidance.ports import free_udp_base
 
     return free_udp_base(n, host)
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
 
 
 # ----------------------------------------------------------------------------- the daemon child
