@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from guidance.ports import free_udp_base, free_udp_port
+from guidance.signals import stop_child
 
 __all__ = ["BridgeProcess", "free_udp_base", "free_udp_port"]
 
@@ -73,14 +74,7 @@ class BridgeProcess:
         """Controlled stop (SIGTERM by PID), waiting up to ``timeout``; then SIGKILL. Returns the exit code."""
         if self.proc is None:
             return 0
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
-        return self.proc.returncode
+        return stop_child(self.proc, timeout, sig)
 
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout)

@@ -71,6 +71,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.proc import cpu_seconds  # noqa: E402
+from guidance.signals import stop_child  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -312,15 +313,9 @@ class Proc:
         return False
 
     def stop(self, timeout: float = 10.0, sig: int = signal.SIGTERM) -> int | None:
-        if self.p.poll() is None:
-            os.kill(self.pid, sig)
-            try:
-                self.p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.pid, signal.SIGKILL)
-                self.p.wait(5)
+        rc = stop_child(self.p, timeout, sig)
         self._f.close()
-        return self.p.returncode
+        return rc
 
 
 def pct(a: np.ndarray, q: float) -> float:

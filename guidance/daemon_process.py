@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from guidance.signals import stop_child
+
 __all__ = ["DaemonProcess", "daemon_command"]
 
 
@@ -80,14 +82,7 @@ class DaemonProcess:
 
     def stop(self, timeout_s: float = 10.0, sig: int = signal.SIGTERM) -> int:
         """Signal the child by PID, wait for it, SIGKILL it after ``timeout_s``; its exit code."""
-        if self.popen.poll() is None:
-            os.kill(self.pid, sig)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                os.kill(self.pid, signal.SIGKILL)
-                self.popen.wait(timeout=timeout_s)
-        self.returncode = self.popen.returncode
+        self.returncode = stop_child(self.popen, timeout_s, sig)
         return self.returncode
 
     def __enter__(self) -> "DaemonProcess":

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import logging
 import signal
+import subprocess
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["stop_on_signals"]
+__all__ = ["stop_on_signals", "stop_child"]
 
 
 @contextmanager
@@ -31,3 +32,19 @@ def stop_on_signals(log: logging.Logger | None = None) -> Iterator[threading.Eve
     finally:
         for s, handler in old.items():
             signal.signal(s, handler)
+
+
+def stop_child(proc: subprocess.Popen, timeout_s: float, sig: int = signal.SIGTERM,
+               log: logging.Logger | None = None) -> int:
+    """Stop a child we started, by its own PID: ``sig`` (a controlled stop), then SIGKILL
+    if it has not exited after ``timeout_s``. Returns its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            if log is not None:
+                log.error("pid %d did not stop within %.0f s: killing it", proc.pid, timeout_s)
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode

@@ -25,7 +25,6 @@ import argparse
 import json
 import logging
 import math
-import signal
 import subprocess
 import sys
 import threading
@@ -40,7 +39,7 @@ import zenoh
 from guidance import wire
 from guidance.analysis import clearances, pairwise_min
 from guidance.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
-from guidance.signals import stop_on_signals
+from guidance.signals import stop_child, stop_on_signals
 from guidance.ports import free_tcp_port, free_udp_base
 from guidance.zenoh_session import router_config
 
@@ -90,16 +89,8 @@ class Part:
         """SIGTERM (a controlled stop), then SIGKILL after ``timeout_s``; only our own PID."""
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                log.error("%s did not stop within %.0f s: killing pid %d", self.name, timeout_s, self.proc.pid)
-                self.proc.kill()
-                self.proc.wait(5)
+        rc = stop_child(self.proc, timeout_s, log=log)
         self._log.close()
-        rc = self.proc.returncode
         log.info("%s stopped (exit %s)", self.name, rc)
         return rc
 

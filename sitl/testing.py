@@ -25,7 +25,6 @@ SIGTERM, then SIGKILL after 5 s. It never signals anything it did not start.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -33,6 +32,7 @@ from contextlib import contextmanager
 from typing import Iterator, Sequence
 
 from guidance.ports import free_udp_base
+from guidance.signals import stop_child
 
 __all__ = ["SitlProcess", "sitl_process", "free_udp_base"]
 
@@ -87,13 +87,7 @@ class SitlProcess:
 
     def stop(self, timeout_s: float = 5.0) -> int:
         """SIGTERM the child (by PID), then SIGKILL after timeout_s; returns its exit code."""
-        if self.proc.poll() is None:
-            os.kill(self.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                os.kill(self.pid, signal.SIGKILL)
-                self.proc.wait(timeout_s)
+        stop_child(self.proc, timeout_s)
         self._reader.join(timeout_s)
         if self.proc.stdout:
             self.proc.stdout.close()
