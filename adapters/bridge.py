@@ -25,17 +25,17 @@ import logging
 import math
 import os
 import selectors
-from collections import Counter
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 
-from adapters.geo import GeoOrigin, NedRotation, global_to_swarm
 from adapters.lifecycle import AIRBORNE, Lifecycle, altitude_hold, guidance_decision
-from adapters.link import Link, Pending, make_link
+from adapters.links import Link, Pending, make_link
 from adapters.urls import LinkUrl, default_url, parse_url
 from adapters.zenoh_io import ZenohIO
-from guidance import wire
+from guidance.contracts import wire
+from guidance.contracts.frames import GeoOrigin, NedRotation, global_to_swarm
 
 __all__ = ["VehicleSpec", "vehicles_from_scenario", "VehicleBridge", "Bridge", "RESEND_AFTER", "RESEND_MIN"]
 
@@ -491,7 +491,7 @@ class Bridge:
         def link(s: VehicleSpec) -> Link:
             kw = dict(sysid=s.sysid, signing_key=s.signing_key, telemetry_hz=scenario.rates.telemetry_hz)
             if quiet_streams and s.backend == "pymavlink":
-                from adapters.pymavlink_link import QUIET_STREAMS
+                from adapters.links.pymavlink_link import QUIET_STREAMS
 
                 kw["quiet_streams"] = QUIET_STREAMS
             return make_link(s.backend, s.url, **kw)

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 
-from guidance.zenoh_session import add_zenoh_arguments, config_from_args, open_session
+from guidance.runtime.signals import stop_on_signals
+from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
 __all__ = ["register", "run", "parse_vehicle_arg"]
 
@@ -56,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     import msgspec
 
     from adapters.bridge import Bridge, vehicles_from_scenario
-    from guidance.scenario import load_scenario
+    from guidance.contracts.scenario import load_scenario
 
     sc = load_scenario(args.scenario, count=args.count)
     changes = {k: v for k, v in (("end_action", args.end_action), ("lost_action", args.lost_action)) if v}
@@ -69,27 +68,8 @@ def run(args: argparse.Namespace) -> int:
     if not specs:
         log.error("no vehicles to bridge")
         return 2
-    stop = threading.Event()
-
-    def on_signal(signum, _frame) -> None:
-        log.info("signal %d: controlled stop", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     log.info("bridging %d vehicles under %s: %s", len(specs), sc.prefix,
              ", ".join(f"{s.uav_id}={s.url}({s.backend})" for s in specs))
-    with open_session(config_from_args(args, sc)) as session:
+    with stop_on_signals(log) as stop, open_session(config_from_args(args, sc)) as session:
         bridge = Bridge(sc, specs, session, quiet_streams=args.quiet_streams)
         return bridge.run(stop, duration_s=args.duration)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m adapters.cli [-v] SCENARIO ...``: the bridge alone, without the other subcommands."""
-    from guidance.cli import main_for
-
-    return main_for("adapters.cli", "bridge", argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -23,7 +23,8 @@ from collections import Counter
 
 import zenoh
 
-from guidance import wire
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
 
 __all__ = ["ZenohIO", "SetpointIn"]
 
@@ -39,7 +40,6 @@ class SetpointIn:
         self.vx, self.vy, self.rx, self.t, self.branch = vx, vy, rx, t, branch
 
 
-_BATCH_BRANCH = ("tracking", "repelling", "hold")
 
 
 class ZenohIO:
@@ -47,7 +47,7 @@ class ZenohIO:
 
     def __init__(self, session: zenoh.Session, prefix: str, ids: list[int]) -> None:
         self.session = session
-        self.keys = wire.Keys(prefix)
+        self.keys = Keys(prefix)
         self.ids = set(ids)
         self.setpoints: dict[int, SetpointIn] = {}
         self.drops: Counter[str] = Counter()
@@ -105,7 +105,7 @@ class ZenohIO:
         for i, uid in enumerate(b.ids):
             if uid in self.ids:
                 self.received += 1
-                self.setpoints[uid] = SetpointIn(b.vx[i], b.vy[i], rx, b.t, _BATCH_BRANCH[b.branch[i]])
+                self.setpoints[uid] = SetpointIn(b.vx[i], b.vy[i], rx, b.t, wire.BRANCH_NAMES[b.branch[i]])
                 mine.append(uid)
         if mine:
             self._note_fresh(mine)

@@ -23,8 +23,8 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.proc import cpu_seconds  # noqa: E402
-from guidance.zenoh_session import free_tcp_port, router_config  # noqa: E402
-from tests.adapters.stack import Stack  # noqa: E402
+from guidance.runtime.zenoh_session import free_tcp_port, router_config  # noqa: E402
+from tests.support.stack import Stack  # noqa: E402
 
 
 def measure(n: int, seconds: float) -> dict:

@@ -39,10 +39,11 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.proc import cpu_seconds  # noqa: E402
-from guidance import wire  # noqa: E402
-from guidance.daemon_process import DaemonProcess  # noqa: E402
-from guidance.scenario import load_scenario  # noqa: E402
-from guidance.zenoh_session import build_config, free_tcp_port, router_config  # noqa: E402
+from guidance.contracts import wire  # noqa: E402
+from guidance.contracts.keys import Keys
+from guidance.contracts.scenario import load_scenario  # noqa: E402
+from guidance.runtime.processes import DaemonProcess  # noqa: E402
+from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config  # noqa: E402
 
 SCENARIO = "paper-4.2a"
 
@@ -56,7 +57,7 @@ _ids_only = msgspec.json.Decoder(_Ids)
 
 def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float,
             daemon_args: list[str] | None = None) -> dict:
-    keys = wire.Keys(load_scenario(SCENARIO).prefix)
+    keys = Keys(load_scenario(SCENARIO).prefix)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(router_config([ep]))
     net = zenoh.open(build_config("client", [ep], []))

@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.reference_law import reference_setpoints  # noqa: E402
 from guidance.law import LawParams, setpoints  # noqa: E402
-from tests.guidance.reference_law import reference_setpoints  # noqa: E402
 
 DENSITY = 10.0  # agents per m^2
 

@@ -5,17 +5,17 @@
 
 For each N, real processes on loopback, each started and stopped by its own PID:
 
-* a Zenoh router (``python -m guidance.cli router``) on a free port;
-* the stand-in (``python -m sitl.cli``) with N PX4-flavoured vehicles on free UDP ports,
+* a Zenoh router (``python -m guidance router``) on a free port;
+* the stand-in (``python -m guidance sitl``) with N PX4-flavoured vehicles on free UDP ports,
   its world (target on a circle, one obstacle) on Zenoh, ``--hold-until-flying``, and
   ``--tlog``, which stamps every packet it *handles* with ``time.time()`` (in
   ``Simulator._on_datagram``, right after its epoll loop read the datagram: the moment the
   simulated vehicle acts on it, which includes any wait in the stand-in's own busy loop);
-* the bridge (``python -m adapters.cli``), one process for all N vehicles, or with
+* the bridge (``python -m guidance bridge``), one process for all N vehicles, or with
   ``--bridges K`` K processes, each given a contiguous slice of the vehicles
   (``--only-listed --vehicle ID=udpin:HOST:PORT ...``); ``--quiet-streams`` passes the
   bridge's flag of that name (the stand-in then stops LOCAL_POSITION_NED and ATTITUDE);
-* the daemon: this file run as ``--daemon-child``, which is ``guidance.daemon.GuidanceDaemon``
+* the daemon: this file run as ``--daemon-child``, which is ``guidance.daemon.service.GuidanceDaemon``
   on its own client session, ticking at the scenario's 20 Hz exactly as
   ``swarm-guidance daemon`` does, publishing per-UAV ``setpoint/{id}`` keys or, with
   ``--publish batch``, one SetpointBatch per tick on ``setpoints/{shard}``, plus a record of every tick (its wall time ``t``, which
@@ -71,7 +71,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.proc import cpu_seconds  # noqa: E402
-from guidance.signals import stop_child  # noqa: E402
+from guidance.runtime.signals import stop_child  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -125,7 +125,7 @@ def port_block(n: int, host: str = "127.0.0.1") -> int:
     ports; a block inside the ephemeral range can be taken from under the bridge (seen at
     N = 100: one vehicle never connected). ``guidance.ports.free_udp_base`` avoids it.
     """
-    from guidance.ports import free_udp_base
+    from guidance.runtime.ports import free_udp_base
 
     return free_udp_base(n, host)
 
@@ -135,9 +135,9 @@ def daemon_child(argv: list[str]) -> int:
     """``--daemon-child SCENARIO ENDPOINT OUT.npz PUBLISH``: the real daemon, recording its ticks."""
     import zenoh
 
-    from guidance.daemon import GuidanceDaemon
-    from guidance.scenario import load_scenario
-    from guidance.zenoh_session import build_config
+    from guidance.contracts.scenario import load_scenario
+    from guidance.daemon.service import GuidanceDaemon
+    from guidance.runtime.zenoh_session import build_config
 
     path, endpoint, out, publish = argv
     scenario = load_scenario(path)
@@ -333,11 +333,11 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
             bridges: int = 1, quiet_streams: bool = False) -> dict:
     import zenoh
 
-    from adapters.geo import NedRotation
-    from guidance import wire
-    from guidance.frames import GeoOrigin, swarm_to_geodetic
-    from guidance.scenario import load_scenario
-    from guidance.zenoh_session import build_config, free_tcp_port
+    from guidance.contracts import wire
+    from guidance.contracts.frames import GeoOrigin, NedRotation, swarm_to_geodetic
+    from guidance.contracts.keys import Keys
+    from guidance.contracts.scenario import load_scenario
+    from guidance.runtime.zenoh_session import build_config, free_tcp_port
 
     py = sys.executable
     work.mkdir(parents=True, exist_ok=True)
@@ -348,7 +348,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     sc = load_scenario(path)
     ids = sc.uav_ids()
     id_base = sc.swarm.id_base
-    keys = wire.Keys(sc.prefix)
+    keys = Keys(sc.prefix)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     tlog = str(work / f"sitl-{n}.tlog")
     rec_path = str(work / f"daemon-{n}.npz")
@@ -368,7 +368,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     session = None
     subs = []
     try:
-        router = Proc("router", [py, "-m", "guidance.cli", "router", "--listen", ep], work / f"router-{n}.log")
+        router = Proc("router", [py, "-m", "guidance", "router", "--listen", ep], work / f"router-{n}.log")
         procs.append(router)
         if not router.wait_for("router listening", 20):
             raise RuntimeError("router did not start:\n" + router.text()[-2000:])
@@ -376,7 +376,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
         subs = [session.declare_subscriber(keys.status("*"), on_status),
                 session.declare_subscriber(keys.metrics("*", "*"), on_metrics)]
         zargs = ["--mode", "client", "--connect", ep]
-        sitl = Proc("sitl", [py, "-m", "sitl.cli", str(path), "--port-base", str(port_base), "--tlog", tlog,
+        sitl = Proc("sitl", [py, "-m", "guidance", "sitl", str(path), "--port-base", str(port_base), "--tlog", tlog,
                              "--hold-until-flying", "--summary-every", "5"] + zargs, work / f"sitl-{n}.log")
         procs.append(sitl)
         if not sitl.wait_for("sitl: ready", 120):
@@ -389,9 +389,9 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
         slices = bridge_slices(n, bridges)
         for b, sl in enumerate(slices):
             if len(slices) == 1:
-                cmd = [py, "-m", "adapters.cli", str(path)]
+                cmd = [py, "-m", "guidance", "bridge", str(path)]
             else:  # a slice of the fleet: its vehicles on their default URLs (udpin, port_base + index)
-                cmd = [py, "-m", "adapters.cli", str(path), "--only-listed"]
+                cmd = [py, "-m", "guidance", "bridge", str(path), "--only-listed"]
                 for i in sl:
                     cmd += ["--vehicle", f"{ids[i]}=udpin:{sc.vehicles.host}:{port_base + i}"]
             if quiet_streams:

@@ -1,6 +1,6 @@
 """Benchmark: the largest fleet the stand-in keeps in real time on one core.
 
-For each vehicle count N, the stand-in (``python -m sitl.cli``, default rates) runs in its
+For each vehicle count N, the stand-in (``python -m guidance sitl``, default rates) runs in its
 own process, one thread. By default it is pinned to core 0 and this client to core 1
 (``--no-pin`` leaves both to the scheduler), so "one core" is literal and the client's own
 work is not charged to the stand-in. The client receives every vehicle's telemetry on N
@@ -43,9 +43,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sitl.mavcodec import _crc16, frame, msg_type  # noqa: E402
+from guidance.contracts.mavcodec import _crc16, frame, msg_type  # noqa: E402
 from sitl.cli import READY_PREFIX  # noqa: E402
-from sitl.testing import free_udp_base  # noqa: E402
+from tests.support.sitl import free_udp_base  # noqa: E402
 
 SCENARIO = """
 [scenario]
@@ -92,7 +92,7 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
             s.bind(("127.0.0.1", base + i))
             s.setblocking(False)
             socks.append(s)
-        cmd = [sys.executable, "-m", "sitl.cli", str(path), "--port-base", str(base), "--no-world", "-q",
+        cmd = [sys.executable, "-m", "guidance", "sitl", str(path), "--port-base", str(base), "--no-world", "-q",
                "--summary-every", "3600"]
         out = open(Path(tmp) / "sitl.out", "w")  # a file, not a pipe: nobody reads it while we measure
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, cwd=ROOT)

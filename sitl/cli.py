@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 import time
+from typing import TYPE_CHECKING
 
-from guidance.scenario import DEFAULT_SCENARIO, ScenarioError, SitlFault, load_scenario
-from guidance.zenoh_session import add_zenoh_arguments, config_from_args
+from guidance.contracts.scenario import DEFAULT_SCENARIO, ScenarioError, SitlFault, load_scenario
+from guidance.runtime.signals import stop_on_signals
+from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
+
+if TYPE_CHECKING:
+    from guidance.contracts.scenario import Scenario
+    from sitl.sim import Simulator, SitlConfig
 
 log = logging.getLogger("sitl")
 
@@ -79,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from sitl.sim import Simulator, SitlConfig, print_flush
+    from sitl.sim import Simulator, SitlConfig
 
     scenario = load_scenario(args.scenario, count=args.count)
     faults = list(scenario.sitl.faults) + args.silence + args.reboot + args.gps_loss
@@ -107,15 +111,19 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             raise ScenarioError(f"{scenario.path}: --{name.replace('_', '-')} must be in [0, 1]")
     sim = Simulator(cfg)
     sim.open()
+    try:
+        with stop_on_signals(on_stop=sim.stop):
+            return _serve(args, scenario, cfg, sim)
+    finally:
+        sim.close()
+
+
+def _serve(args: argparse.Namespace, scenario: Scenario, cfg: SitlConfig, sim: Simulator) -> int:
+    """Publish the world (unless --no-world), print the ready line, run until stopped."""
+    from sitl.sim import print_flush
+
     world = None
     session = None
-    stop_flag = threading.Event()
-
-    def on_signal(signum, _frame) -> None:  # noqa: ANN001
-        stop_flag.set()
-        sim.stop()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         if not args.no_world:
             import zenoh
@@ -141,27 +149,13 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         print_flush("sitl: stopped; " + sim.summary())
         return 0
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
         if world is not None:
             world.stop()
         if session is not None:
             session.close()
-        sim.close()
 
 
 def _pid() -> int:
     import os
 
     return os.getpid()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m sitl.cli SCENARIO ...``: the sitl command alone (used by sitl.testing)."""
-    from guidance.cli import main_for
-
-    return main_for("sitl.cli", "sitl", argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

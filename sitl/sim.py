@@ -37,13 +37,12 @@ from typing import Callable
 
 import numpy as np
 
-from guidance.frames import GeoOrigin, swarm_to_geodetic
-from guidance.scenario import Scenario, ScenarioError, SitlFault
+from guidance.contracts.frames import AnchoredGeodesy, GeoOrigin, swarm_to_geodetic
+from guidance.contracts.mavcodec import _CRC_BYTES, Signer, _crc16, frame, msg_type, parse, verify_signature
+from guidance.contracts.scenario import Scenario, ScenarioError, SitlFault
 from sitl import autopilot as ap
 from sitl.autopilot import MAV_RESULT, Mode
 from sitl.fleet import PARAM_KEYS, SP_NONE, SP_POS, SP_POSVEL, SP_VEL, Fleet
-from sitl.geodesy import AnchoredGeodesy
-from sitl.mavcodec import _CRC_BYTES, Signer, _crc16, frame, msg_type, parse, verify_signature
 
 __all__ = ["SitlConfig", "Simulator", "STREAMS", "sysid_for"]
 

@@ -32,9 +32,10 @@ from typing import Callable, Mapping
 
 import zenoh
 
-from guidance import wire
-from guidance.motion import Trajectory, build_trajectory
-from guidance.scenario import Scenario
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
+from guidance.contracts.scenario import Scenario
+from guidance.offline.motion import Trajectory, build_trajectory
 
 __all__ = ["World"]
 
@@ -70,7 +71,7 @@ class World:
         uav_ids: list[int] | None = None,
     ) -> None:
         self.scenario = scenario
-        self.keys = wire.Keys(scenario.prefix)
+        self.keys = Keys(scenario.prefix)
         self.duration_s = scenario.run.duration_s
         self.rate_hz = rate_hz or scenario.rates.world_hz
         self.speed_up = speed_up

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from guidance.zenoh_session import build_config, free_tcp_port, router_config
+from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
 
 
 @pytest.fixture

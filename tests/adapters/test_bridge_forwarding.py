@@ -1,6 +1,6 @@
 """A fresh setpoint is forwarded to the vehicle at once, not on the bridge's next tick.
 
-Real processes on loopback: the stand-in (``python -m sitl.cli`` with ``--tlog``, whose
+Real processes on loopback: the stand-in (``python -m guidance sitl`` with ``--tlog``, whose
 records are stamped with the wall time at which the stand-in handled each received
 packet), the bridge subprocess, and a Zenoh router in this process. Latency is measured
 from the ``put`` here (wall clock) to the stand-in's tlog stamp of the first
@@ -25,12 +25,13 @@ import pytest
 import zenoh
 from pymavlink import mavutil
 
-from adapters.testing import BridgeProcess
-from guidance import wire
-from guidance.scenario import load_scenario
-from guidance.zenoh_session import build_config
-from sitl.testing import free_udp_base, sitl_process
-from tests.adapters.stack import write_scenario
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
+from guidance.contracts.scenario import load_scenario
+from guidance.runtime.zenoh_session import build_config
+from tests.support.bridge import BridgeProcess
+from tests.support.sitl import free_udp_base, sitl_process
+from tests.support.stack import write_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -55,7 +56,7 @@ def test_fresh_setpoint_reaches_the_vehicle_within_a_few_ms(tmp_path, zenoh_rout
     path = write_scenario(tmp_path, 2, port_base, extra="[bridge]\nend_action = \"hold\"\nstale_s = 0.5\n")
     sc = load_scenario(path)
     a, b = sc.uav_ids()
-    keys = wire.Keys(sc.prefix)
+    keys = Keys(sc.prefix)
     tlog = str(tmp_path / "sitl.tlog")
     session = zenoh.open(build_config("client", [zenoh_router], []))
     phases: dict[int, str] = {}
@@ -151,7 +152,7 @@ def test_a_setpoint_batch_forwards_every_vehicle_at_once(tmp_path, zenoh_router)
     path = write_scenario(tmp_path, n, port_base, extra="[bridge]\nend_action = \"hold\"\nstale_s = 0.5\n")
     sc = load_scenario(path)
     ids = sc.uav_ids()
-    keys = wire.Keys(sc.prefix)
+    keys = Keys(sc.prefix)
     tlog = str(tmp_path / "sitl.tlog")
     session = zenoh.open(build_config("client", [zenoh_router], []))
     phases: dict[int, str] = {}

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from tests.adapters.stack import Stack
+from tests.support.stack import Stack
 
 pytestmark = pytest.mark.slow
 mavlink = mavutil.mavlink

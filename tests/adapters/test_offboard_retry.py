@@ -11,16 +11,15 @@ import time
 
 import msgspec
 import zenoh
+from pymavlink import mavutil  # noqa: E402  (after adapters: MAVLink 2)
 
 from adapters.bridge import VehicleBridge, vehicles_from_scenario
-from adapters.pymavlink_link import PymavlinkLink, px4_custom_mode
-from adapters.testing import free_udp_port
+from adapters.links.pymavlink_link import PymavlinkLink, px4_custom_mode
 from adapters.urls import parse_url
 from adapters.zenoh_io import ZenohIO
-from guidance.scenario import load_scenario
-from guidance.zenoh_session import build_config
-
-from pymavlink import mavutil  # noqa: E402  (after adapters: MAVLink 2)
+from guidance.contracts.scenario import load_scenario
+from guidance.runtime.zenoh_session import build_config
+from tests.support.bridge import free_udp_port
 
 mavlink = mavutil.mavlink
 

@@ -7,7 +7,8 @@ import time
 import zenoh
 
 from adapters.zenoh_io import ZenohIO
-from guidance import wire
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
 
 PREFIX = "swarm/test-io"
 
@@ -24,7 +25,7 @@ def wait(cond, timeout=3.0) -> bool:
 def test_setpoints_per_key_and_batched_with_validation(session_factory):
     io = ZenohIO(session_factory(), PREFIX, [1, 2, 3])
     pub = session_factory()
-    k = wire.Keys(PREFIX)
+    k = Keys(PREFIX)
     try:
         time.sleep(0.3)
         pub.put(k.setpoint(2), wire.encode(wire.Setpoint(t=time.time(), id=2, vx=0.5, vy=-0.25, branch="tracking")))
@@ -55,8 +56,8 @@ def test_guidance_liveliness_tracking(session_factory):
     try:
         assert io.guidance_alive() is None  # never seen
         daemon = session_factory()
-        tok_a = daemon.liveliness().declare_token(wire.Keys(PREFIX).alive_guidance("a"))
-        tok_b = daemon.liveliness().declare_token(wire.Keys(PREFIX).alive_guidance("b"))
+        tok_a = daemon.liveliness().declare_token(Keys(PREFIX).alive_guidance("a"))
+        tok_b = daemon.liveliness().declare_token(Keys(PREFIX).alive_guidance("b"))
         assert wait(lambda: io.guidance_alive() is True and len(io.guidance_tokens) == 2)
         tok_a.undeclare()
         assert wait(lambda: len(io.guidance_tokens) == 1) and io.guidance_alive() is True
@@ -69,7 +70,7 @@ def test_guidance_liveliness_tracking(session_factory):
 def test_states_statuses_and_alive_tokens(session_factory):
     io = ZenohIO(session_factory(), PREFIX, [4])
     obs = session_factory()
-    k = wire.Keys(PREFIX)
+    k = Keys(PREFIX)
     got: dict[str, list] = {"state": [], "status": [], "alive": []}
     subs = [
         obs.declare_subscriber(k.state("*"), lambda s: got["state"].append((wire.decode(s.payload.to_bytes(), wire.UavState), str(s.encoding)))),

@@ -10,9 +10,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from bench.reference_law import reference_setpoints
 from guidance.law import REPELLING, TRACKING, LawParams, evaluate, setpoints
-
-from .reference_law import reference_setpoints
 
 P = LawParams()
 NO_OBS = np.zeros((0, 5))

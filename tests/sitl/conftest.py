@@ -18,9 +18,9 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink's mavutil is importe
 import pytest
 from pymavlink import mavutil
 
-from guidance.scenario import load_scenario
+from guidance.contracts.scenario import load_scenario
 from sitl.sim import Simulator, SitlConfig
-from sitl.testing import free_udp_base
+from tests.support.sitl import free_udp_base
 
 SCENARIO_TOML = """
 [scenario]

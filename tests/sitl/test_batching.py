@@ -10,8 +10,8 @@ from collections import Counter
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from guidance.contracts.mavcodec import parse
 from sitl.fleet import SP_POS
-from sitl.mavcodec import parse
 from sitl.sim import MAX_DATAGRAM
 from tests.sitl.conftest import running_sim
 

@@ -10,8 +10,8 @@ from mavsdk.plugins.action import Action
 from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, Telemetry
 
-from sitl.testing import sitl_process
 from tests.sitl.conftest import write_scenario
+from tests.support.sitl import sitl_process
 
 # Vehicles 2 and 4 (UAV ids) are ArduPilot Copter, the rest PX4.
 MIXED = """

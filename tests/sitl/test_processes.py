@@ -14,12 +14,13 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from guidance import wire
-from guidance.scenario import load_scenario
-from guidance.zenoh_session import build_config, free_tcp_port, router_config
-from sitl.testing import free_udp_base, sitl_process
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
+from guidance.contracts.scenario import load_scenario
+from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
 from sitl.world import World
 from tests.sitl.conftest import Client, write_scenario
+from tests.support.sitl import free_udp_base, sitl_process
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 
@@ -97,7 +98,7 @@ def test_sitl_process_starts_serves_and_stops_cleanly(tmp_path):
     endpoint = f"tcp/127.0.0.1:{router_port}"
     path = write_scenario(tmp_path)
     sc = load_scenario(path)
-    keys = wire.Keys(sc.prefix)
+    keys = Keys(sc.prefix)
     with zenoh.open(router_config([endpoint])) as router:
         got: dict[str, list] = {"target": [], "obstacle": [], "world": []}
 
@@ -134,7 +135,7 @@ def test_sitl_process_starts_serves_and_stops_cleanly(tmp_path):
 
 
 def test_count_beyond_an_explicit_list_is_an_error_naming_the_scenario():
-    out = subprocess.run([sys.executable, "-m", "sitl.cli", "paper-4.2a", "--count", "4", "--no-world"],
+    out = subprocess.run([sys.executable, "-m", "guidance", "sitl", "paper-4.2a", "--count", "4", "--no-world"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "paper-4.2a" in out.stderr and "4" in out.stderr
@@ -144,7 +145,7 @@ def test_world_holds_until_every_uav_flies_then_runs_and_ends(tmp_path):
     path = write_scenario(tmp_path)
     sc = load_scenario(path, count=2)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    keys = wire.Keys(sc.prefix)
+    keys = Keys(sc.prefix)
     with zenoh.open(router_config([endpoint])) as session:
         with World(sc, session, hold_until_flying=True, rate_hz=50, speed_up=4.0) as world:
             statuses = {i: session.declare_publisher(keys.status(i), encoding=wire.encoding_of(wire.VehicleStatus))
@@ -174,7 +175,7 @@ def test_world_holds_until_every_uav_flies_then_runs_and_ends(tmp_path):
 def test_world_takes_replayed_tracks(scenario_path):
     import numpy as np
 
-    from guidance.motion import Sampled
+    from guidance.offline.tracks import Sampled
 
     sc = load_scenario(scenario_path, count=1)
     track = Sampled(np.array([0.0, 10.0]), np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[1.0, 0.0], [1.0, 0.0]]))

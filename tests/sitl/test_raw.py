@@ -8,11 +8,11 @@ import time
 import numpy as np
 from pymavlink import mavutil
 
-from guidance.frames import GeoOrigin, geodetic_to_swarm
-from guidance.scenario import load_scenario
+from guidance.contracts.frames import GeoOrigin, geodetic_to_swarm
+from guidance.contracts.scenario import load_scenario
 from sitl.sim import sysid_for
-from sitl.testing import free_udp_base
 from tests.sitl.conftest import PX4_HOLD, PX4_OFFBOARD, Client, fly_up, running_sim
+from tests.support.sitl import free_udp_base
 
 KEY = bytes(range(32))
 
@@ -332,6 +332,6 @@ def test_tlog_is_readable_by_mavutil(scenario_path, tmp_path):
 
 
 def _fault(kind: str, at: float, dur: float):
-    from guidance.scenario import SitlFault
+    from guidance.contracts.scenario import SitlFault
 
     return SitlFault(kind=kind, at_s=at, for_s=dur, ids=[1])

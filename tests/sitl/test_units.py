@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from guidance.frames import GeoOrigin, geodetic_to_swarm, swarm_to_geodetic
+from guidance.contracts.frames import AnchoredGeodesy, GeoOrigin, geodetic_to_swarm, swarm_to_geodetic
+from guidance.contracts.mavcodec import Signer, frame, msg_type, parse, verify_signature
 from sitl.autopilot import Mode
 from sitl.fleet import PARAM_KEYS, SP_VEL, Fleet
-from sitl.geodesy import AnchoredGeodesy
-from sitl.mavcodec import Signer, frame, msg_type, parse, verify_signature
 
 KEY = bytes(range(32))
 

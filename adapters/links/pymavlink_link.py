@@ -1,0 +1,458 @@
+"""The pymavlink back end: MAVLink 2 over UDP, TCP or serial, read without blocking.
+
+Commands are COMMAND_LONG resent every ``resend_s`` until COMMAND_ACK (bounded by
+``tries``); the takeoff altitude is the PARAM_SET of PX4's MIS_TAKEOFF_ALT, confirmed by
+its PARAM_VALUE echo. Setpoints are SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED,
+type_mask 3527 (velocity only), sent by the bridge at its setpoint rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import struct
+import time
+
+os.environ.setdefault("MAVLINK20", "1")  # signing and PX4 need MAVLink 2; set before pymavlink loads a dialect
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.generator.mavcrc import x25crc  # noqa: E402
+
+from adapters.links.base import Link, Pending  # noqa: E402
+from adapters.urls import LinkUrl  # noqa: E402
+
+__all__ = ["PymavlinkLink", "TYPE_MASK_VELOCITY", "QUIET_STREAMS", "px4_custom_mode", "result_name"]
+
+log = logging.getLogger("adapters.pymavlink")
+mavlink = mavutil.mavlink
+
+TYPE_MASK_VELOCITY = 3527  # 0b0000110111000111: velocity only
+FRAME_LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
+
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
+PX4_SUB_LOITER = 3
+AP_GUIDED, AP_LOITER = 4, 5
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+NAN = math.nan
+
+# ---- fast paths for unsigned MAVLink 2 (the per-packet hot spots; pymavlink elsewhere)
+# Out: SET_POSITION_TARGET_LOCAL_NED packed here, the bytes pymavlink's encode + pack give
+# (tests/adapters/test_pymavlink_link.py compares them), in ~3 us instead of ~20.
+_SPT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_SPT_CRC_EXTRA = mavlink.MAVLink_set_position_target_local_ned_message.crc_extra
+_SPT_PAYLOAD = struct.Struct("<I11fHBBB")
+_HDR2 = struct.Struct("<BBBBBBBHB")
+# In: datagrams are walked packet by packet; only the messages _handle acts on are decoded
+# (GLOBAL_POSITION_INT directly, the rare rest by pymavlink); the stand-in or PX4 sends
+# about 3 times as many it ignores (LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS, ...).
+_GPI_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+_GPI_CRC_EXTRA = mavlink.MAVLink_global_position_int_message.crc_extra
+_GPI = struct.Struct("<IiiiihhhH")
+# What the bridge never reads and a vehicle streams at the telemetry rate (PX4's default
+# streams, the stand-in's): LOCAL_POSITION_NED and ATTITUDE. Switched off with
+# ``--quiet-streams`` only: another ground station on the same link may want them.
+QUIET_STREAMS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE)
+QUIET_TRIES = 5
+_WANTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
+                     mavlink.MAVLINK_MSG_ID_PARAM_VALUE, mavlink.MAVLINK_MSG_ID_HOME_POSITION})
+try:  # what pymavlink uses when it is installed (it is a dependency here)
+    import fastcrc as _fastcrc
+
+    _mcrf4xx = _fastcrc.crc16.mcrf4xx
+except ImportError:  # pragma: no cover
+    _mcrf4xx = None
+
+
+def _crc(data: bytes, extra: int) -> int:
+    if _mcrf4xx is not None:
+        return _mcrf4xx(bytes((extra,)), _mcrf4xx(data, 0xFFFF))
+    c = x25crc(data)
+    c.accumulate(bytes((extra,)))
+    return c.crc
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's HEARTBEAT custom_mode: main << 16 | sub << 24."""
+    return (main << 16) | (sub << 24)
+
+
+def result_name(result: int) -> str:
+    e = mavlink.enums["MAV_RESULT"].get(result)
+    return e.name if e else f"MAV_RESULT_{result}"
+
+
+class _Cmd:
+    def __init__(self, pending: Pending, command: int, params: tuple, tries: int) -> None:
+        self.pending, self.command, self.params, self.tries_left = pending, command, params, tries
+        self.sent = 0
+        self.next_t = 0.0
+
+
+class PymavlinkLink(Link):
+    name = "pymavlink"
+
+    def __init__(self, url: LinkUrl, *, source_system: int = 245, source_component: int = 190,
+                 resend_s: float = 0.5, tries: int = 5, quiet_streams: tuple[int, ...] = (), **kw) -> None:
+        super().__init__(url, **kw)
+        # Message ids to switch off once positions flow (SET_MESSAGE_INTERVAL -1; opt-in, see QUIET_STREAMS)
+        self.quiet_streams = tuple(quiet_streams)
+        self._quiet_seen: set[int] = set()  # of those, the ones that still arrived since the last request
+        self._quiet_tries = 0
+        self._next_quiet = 0.0
+        self.source_system, self.source_component = source_system, source_component
+        self.resend_s, self.tries = resend_s, tries
+        self.conn = None
+        self._cmds: dict[int, _Cmd] = {}
+        self._params: dict[str, tuple[Pending, float, int, float]] = {}
+        self._next_hb = 0.0
+        self._next_stream_req = 0.0
+        self._boot = time.monotonic()
+        self._compid = 1
+        self._base_mode = 0
+        self._fast_out = self._fast_in = False
+        self.skipped = 0  # packets not decoded (messages the bridge does not act on)
+
+    # ------------------------------------------------------------------ lifetime
+    def open(self) -> None:
+        kw = dict(source_system=self.source_system, source_component=self.source_component, dialect="ardupilotmega")
+        if self.url.kind == "serial":
+            kw["baud"] = self.url.baud
+        if self.url.kind == "tcp":
+            kw.update(autoreconnect=True, retries=0)
+        self.conn = mavutil.mavlink_connection(self.url.pymavlink(), **kw)
+        if self.signing_key:
+            # Outgoing messages are signed; incoming ones must carry a valid signature.
+            self.conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        # The fast paths: unsigned MAVLink 2 only; reading datagrams ourselves needs UDP.
+        self._fast_out = not self.signing_key and float(mavutil.mavlink.WIRE_PROTOCOL_VERSION) == 2.0
+        self._fast_in = self._fast_out and isinstance(self.conn, mavutil.mavudp)
+        self.is_open = True
+
+    def close(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+        self.conn = None
+        self.is_open = False
+
+    def fileno(self) -> int | None:
+        if self.conn is None:
+            return None
+        port = getattr(self.conn, "port", None)
+        if port is not None and hasattr(port, "fileno"):
+            return port.fileno()
+        fd = getattr(self.conn, "fd", None)
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    # ------------------------------------------------------------------ receive
+    def pump(self) -> None:
+        if self.conn is None:
+            return
+        if self._fast_in:
+            self._pump_udp()
+            return
+        for _ in range(1000):  # bounded: one call drains at most this many messages
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ConnectionError) as exc:
+                log.debug("%s: read failed: %s", self.url, exc)
+                return
+            if msg is None:
+                return
+            self._handle(msg)
+
+    def _pump_udp(self) -> None:
+        """Read datagrams off the UDP socket and decode only what ``_handle`` acts on (bounded)."""
+        conn = self.conn
+        sock = conn.port
+        wanted, skipped, quiet = _WANTED, 0, self.quiet_streams
+        for _ in range(1000):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # e.g. ECONNREFUSED on udpout before the peer listens
+                log.debug("%s: read failed: %s", self.url, exc)
+                break
+            if conn.udp_server:  # what mavudp.recv does: the address our writes go to
+                if addr not in conn.clients:
+                    conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+            i, n = 0, len(data)
+            while i < n:
+                if data[i] != 0xFD or n - i < 12:  # MAVLink 1, or not a packet start: pymavlink's parser
+                    self._parse_rest(data[i:])
+                    break
+                plen = data[i + 1]
+                end = i + 12 + plen + (13 if data[i + 2] & 1 else 0)
+                if end > n:
+                    self._parse_rest(data[i:])
+                    break
+                msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+                if msgid == _GPI_ID:
+                    self._gpi_packet(data, i, plen)
+                elif msgid in wanted:
+                    self._parse_rest(data[i:end])
+                else:
+                    skipped += 1
+                    if quiet and msgid in quiet:
+                        self._quiet_seen.add(msgid)
+                i = end
+        self.skipped += skipped
+
+    def _parse_rest(self, chunk: bytes) -> None:
+        mav = self.conn.mav
+        msg = mav.parse_char(chunk)
+        for _ in range(64):  # bounded: the messages left in pymavlink's buffer
+            if msg is None:
+                return
+            self.conn.post_message(msg)
+            self._handle(msg)
+            msg = mav.parse_char(b"")
+
+    def _gpi_packet(self, data: bytes, i: int, plen: int) -> None:
+        """GLOBAL_POSITION_INT at data[i:], checked (CRC) and unpacked without a pymavlink object."""
+        body_end = i + 10 + plen
+        if int.from_bytes(data[body_end:body_end + 2], "little") != _crc(data[i + 1:body_end], _GPI_CRC_EXTRA):
+            self.telem.rejected += 1  # what pymavlink reports as BAD_DATA
+            return
+        src = data[i + 5]
+        t = self.telem
+        if t.sysid == 0 or src != t.sysid:
+            return
+        payload = data[i + 10:body_end]
+        if plen < _GPI.size:
+            payload = payload + bytes(_GPI.size - plen)  # MAVLink 2 trims trailing zeros
+        self._position(*_GPI.unpack_from(payload))
+
+    def _position(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int, vx: int, vy: int, vz: int,
+                  hdg: int = 0) -> None:
+        t = self.telem
+        if 0 <= time_boot_ms + 2000 < t.time_boot_ms:
+            t.reboots += 1
+            log.warning("%s: time_boot_ms went back from %d to %d: vehicle rebooted", self.url, t.time_boot_ms, time_boot_ms)
+        t.time_boot_ms = time_boot_ms
+        t.pos_rx, t.pos_rx_wall = time.monotonic(), time.time()
+        t.pos_count += 1
+        t.lat_deg, t.lon_deg = lat * 1e-7, lon * 1e-7
+        t.alt_amsl_m, t.rel_alt_m = alt * 1e-3, relative_alt * 1e-3
+        t.vn, t.ve, t.vd = vx * 1e-2, vy * 1e-2, vz * 1e-2
+        if self.on_position:
+            self.on_position(t)
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.telem.rejected += 1
+            return
+        src = msg.get_srcSystem()
+        t = self.telem
+        if kind == "HEARTBEAT":
+            if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return
+            if t.sysid == 0:
+                if self.want_sysid is not None and src != self.want_sysid:
+                    t.rejected += 1
+                    return
+                t.sysid, self._compid = src, msg.get_srcComponent()
+            if src != t.sysid:
+                t.rejected += 1
+                return
+            now = time.monotonic()
+            t.hb_rx, t.hb_count = now, t.hb_count + 1
+            t.autopilot = "ardupilot" if msg.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+            t.armed = bool(msg.base_mode & ARMED_FLAG)
+            self._base_mode = msg.base_mode
+            t.mode = mavutil.mode_string_v10(msg)
+            if t.autopilot == "px4":
+                t.external = (msg.custom_mode >> 16) & 0xFF == PX4_MAIN_OFFBOARD
+            else:
+                t.external = msg.custom_mode == AP_GUIDED
+            return
+        if t.sysid == 0 or src != t.sysid:
+            return
+        if kind == "GLOBAL_POSITION_INT":
+            self._position(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz)
+        elif kind == "COMMAND_ACK":
+            cmd = self._cmds.get(msg.command)
+            if cmd is None:
+                return
+            if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                cmd.next_t = time.monotonic() + 2 * self.resend_s
+                return
+            del self._cmds[msg.command]
+            cmd.pending.resolve(msg.result == mavlink.MAV_RESULT_ACCEPTED, result_name(msg.result))
+        elif kind == "PARAM_VALUE":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            entry = self._params.get(name.rstrip("\x00"))
+            if entry and abs(msg.param_value - entry[1]) < 1e-3:
+                del self._params[name]
+                entry[0].resolve(True, "PARAM_VALUE")
+        elif kind == "HOME_POSITION":
+            t.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    # ------------------------------------------------------------------ send
+    def service(self, now: float) -> None:
+        if self.conn is None:
+            return
+        if now >= self._next_hb:
+            self._next_hb = now + 1.0
+            self._send(self.conn.mav.heartbeat_send, mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                       mavlink.MAV_STATE_ACTIVE)
+        if self.telem.sysid and now - self.telem.pos_rx > 2.0 and now >= self._next_stream_req:
+            # ArduPilot streams only on request; PX4 honours SET_MESSAGE_INTERVAL. Repeated until positions flow.
+            self._next_stream_req = now + 2.0
+            rate = max(1, int(round(self.telemetry_hz)))
+            self._send(self.conn.mav.request_data_stream_send, self.telem.sysid, self._compid,
+                       mavlink.MAV_DATA_STREAM_POSITION, rate, 1)
+            self._send(self.conn.mav.request_data_stream_send, self.telem.sysid, self._compid,
+                       mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, 2, 1)
+            self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid,
+                       mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                       1e6 / self.telemetry_hz, 0, 0, 0, 0, 0)
+        if self.quiet_streams and self.telem.pos_count and now >= self._next_quiet and self._quiet_tries < QUIET_TRIES:
+            # Fire and forget, checked by what still arrives: resent (bounded) while a quiet stream is seen.
+            ids = self.quiet_streams if self._quiet_tries == 0 else tuple(sorted(self._quiet_seen))
+            if ids:
+                self._quiet_tries += 1
+                for mid in ids:
+                    self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid,
+                               mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, -1, 0, 0, 0, 0, 0)
+            self._quiet_seen.clear()
+            self._next_quiet = now + 2.0
+        for cid, cmd in list(self._cmds.items()):
+            if now < cmd.next_t:
+                continue
+            if cmd.tries_left <= 0:
+                del self._cmds[cid]
+                cmd.pending.resolve(False, f"TIMEOUT (no COMMAND_ACK after {cmd.sent} sends)")
+                continue
+            cmd.tries_left -= 1
+            self._send(self.conn.mav.command_long_send, self.telem.sysid, self._compid, cmd.command,
+                       min(cmd.sent, 255), *cmd.params)
+            cmd.sent += 1
+            cmd.next_t = now + self.resend_s
+        for name, (pending, value, tries_left, next_t) in list(self._params.items()):
+            if now < next_t:
+                continue
+            if tries_left <= 0:
+                del self._params[name]
+                pending.resolve(False, f"TIMEOUT (no PARAM_VALUE for {name})")
+                continue
+            self._send(self.conn.mav.param_set_send, self.telem.sysid, self._compid, name.encode(), value,
+                       mavlink.MAV_PARAM_TYPE_REAL32)
+            self._params[name] = (pending, value, tries_left - 1, now + self.resend_s)
+
+    def _send(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except OSError as exc:  # e.g. udpin before the peer's address is known, or a dropped TCP link
+            log.debug("%s: send failed: %s", self.url, exc)
+
+    def command(self, what: str, command: int, *params: float) -> Pending:
+        """Send COMMAND_LONG until acknowledged (bounded); a new one replaces a pending one of the same id."""
+        p = Pending(what)
+        params = tuple(params) + (0.0,) * (7 - len(params))
+        old = self._cmds.get(command)
+        if old:
+            old.pending.resolve(False, "SUPERSEDED")
+        self._cmds[command] = _Cmd(p, command, params, self.tries)
+        self.service(time.monotonic())
+        return p
+
+    def set_param(self, name: str, value: float) -> Pending:
+        p = Pending(f"set {name}")
+        self._params[name] = (p, float(value), self.tries, 0.0)
+        self.service(time.monotonic())
+        return p
+
+    def cancel_pending(self) -> None:
+        for cmd in self._cmds.values():
+            cmd.pending.resolve(False, "CANCELLED")
+        for pending, *_ in self._params.values():
+            pending.resolve(False, "CANCELLED")
+        self._cmds.clear()
+        self._params.clear()
+
+    def _nan(self) -> float:
+        return NAN if self.telem.autopilot == "px4" else 0.0
+
+    def prepare_takeoff(self, rel_alt_m: float) -> Pending:
+        if self.telem.autopilot == "ardupilot":
+            # ArduPilot takes off in GUIDED with the altitude in NAV_TAKEOFF's p7.
+            return self.command("set GUIDED", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_GUIDED, 0)
+        return self.set_param("MIS_TAKEOFF_ALT", rel_alt_m)
+
+    def arm(self) -> Pending:
+        return self.command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def takeoff(self, rel_alt_m: float) -> Pending:
+        if self.telem.autopilot == "ardupilot":
+            return self.command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, rel_alt_m)
+        # PX4: p7 NaN means "use MIS_TAKEOFF_ALT", set in prepare_takeoff (MAVSDK does the same).
+        return self.command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN)
+
+    def _armed_flag(self) -> int:
+        return CUSTOM | (ARMED_FLAG if self.telem.armed else 0)
+
+    def start_external(self) -> Pending:
+        if self.telem.autopilot == "ardupilot":
+            return self.command("set GUIDED", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_GUIDED, 0)
+        return self.command("set OFFBOARD", mavlink.MAV_CMD_DO_SET_MODE, self._armed_flag(), PX4_MAIN_OFFBOARD, 0)
+
+    def end_action(self, kind: str) -> Pending:
+        ap = self.telem.autopilot == "ardupilot"
+        if kind == "hold":
+            if ap:
+                return self.command("hold (LOITER)", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_LOITER, 0)
+            return self.command("hold (AUTO.LOITER)", mavlink.MAV_CMD_DO_SET_MODE, self._armed_flag(), PX4_MAIN_AUTO,
+                                PX4_SUB_LOITER)
+        if kind == "land":
+            n = self._nan()
+            return self.command("land", mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, n, n, n, n)
+        if kind == "return":
+            return self.command("return", mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        raise ValueError(f"unknown action {kind!r}")
+
+    def send_velocity(self, vn: float, ve: float, vd: float) -> None:
+        if self.conn is None or self.telem.sysid == 0:
+            return
+        boot_ms = int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
+        if self._fast_out:
+            self._send(self._write, self.velocity_packet(boot_ms, vn, ve, vd))
+        else:
+            self._send(self.conn.mav.set_position_target_local_ned_send, boot_ms, self.telem.sysid, self._compid,
+                       FRAME_LOCAL_NED, TYPE_MASK_VELOCITY, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
+        self.setpoints_sent += 1
+
+    def velocity_packet(self, boot_ms: int, vn: float, ve: float, vd: float) -> bytes:
+        """The unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED pymavlink would pack now (same seq, ids, bytes)."""
+        mav = self.conn.mav
+        payload = _SPT_PAYLOAD.pack(boot_ms, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0, TYPE_MASK_VELOCITY,
+                                    self.telem.sysid, self._compid, FRAME_LOCAL_NED)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:  # as pymavlink: MAVLink 2 trims trailing zeros
+            plen -= 1
+        if plen != len(payload):
+            payload = payload[:plen]
+        head = _HDR2.pack(0xFD, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
+        body = head[1:] + payload
+        return head[:1] + body + _crc(body, _SPT_CRC_EXTRA).to_bytes(2, "little")
+
+    def _write(self, buf: bytes) -> None:
+        """What ``MAVLink.send`` does after packing: write, then the sequence and the counters."""
+        conn = self.conn
+        mav = conn.mav
+        clients = conn.clients if self._fast_in and conn.udp_server else None
+        if clients is not None and len(clients) == 1:  # mavudp.write's case of one peer, without its per-call set walk
+            for addr in clients:
+                conn.port.sendto(buf, addr)
+        else:
+            conn.write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)

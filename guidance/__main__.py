@@ -1,0 +1,7 @@
+"""``python -m guidance``: the ``swarm-guidance`` command."""
+
+import sys
+
+from guidance.app.cli import main
+
+sys.exit(main())

@@ -1,0 +1,85 @@
+"""``swarm-guidance``: the one console script, a lazy registry of subcommands.
+
+Each subcommand lives in the module that owns the job, which exposes
+``register(subparsers)``: it adds its parsers and sets ``func`` to a callable taking the
+parsed arguments and returning the exit code. Only the chosen command's module is
+imported, so ``swarm-guidance sitl`` does not load the daemon, and a broken module
+elsewhere cannot stop it. ``python -m guidance`` is the same command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+
+__all__ = ["COMMANDS", "build_parser", "main", "setup_logging"]
+
+# command -> (module that registers it, one-line help), in the order ``--help`` lists them.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("guidance.app.offline", "run a scenario offline (in-process, deterministic, no network)"),
+    "plot": ("guidance.app.offline", "plot a run log (trajectories, distances, clearances) to a PNG"),
+    "summary": ("guidance.app.offline", "print the summary of a run log"),
+    "scenarios": ("guidance.app.offline", "list the shipped scenarios"),
+    "router": ("guidance.app.router", "run a Zenoh router in this process (the parts connect to it)"),
+    "up": ("guidance.app.up", "run the whole stack locally: stand-in, bridge, world, daemon, recorder"),
+    "sitl": ("sitl.cli", "simulate the scenario's vehicles as MAVLink systems on UDP (PX4 / ArduPilot stand-in)"),
+    "bridge": ("adapters.cli", "bridge the scenario's vehicles (MAVLink) to the swarm (Zenoh)"),
+    "daemon": ("guidance.daemon.command", "run the guidance daemon over Zenoh"),
+    "record": ("guidance.logs.record", "record every Zenoh sample of a run into an MCAP run log"),
+    "replay": ("guidance.logs.replay", "republish a run log's samples on their Zenoh keys with their timing"),
+    "check": ("guidance.logs.check", "re-run the law offline on a run's recorded inputs; report differences"),
+}
+
+# Accepted anywhere on the line (the process helpers pass them after the command).
+_LOGGING_FLAGS = ("-v", "-vv", "--verbose", "-q", "--quiet")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser, with the full parsers of ``command``'s module and one-line stubs for the rest."""
+    parser = argparse.ArgumentParser(
+        prog="swarm-guidance",
+        description="MAVLink drone-swarm guidance: the Yan-Guan-Tan (2010) law over Eclipse Zenoh.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    chosen = COMMANDS[command][0] if command in COMMANDS else None
+    for name, (module, help_text) in COMMANDS.items():
+        if module == chosen:
+            if name == command:
+                importlib.import_module(module).register(sub)
+        else:
+            sub.add_parser(name, help=help_text)
+    return parser
+
+
+def setup_logging(verbose: int, quiet: bool) -> None:
+    """Root logging to stderr: INFO by default, DEBUG with -vv, WARNING with -q."""
+    level = logging.WARNING if quiet else logging.DEBUG if verbose > 1 else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; its exit code (2 on a usage or scenario error, 130 on Ctrl-C)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    flags = [a for a in argv if a in _LOGGING_FLAGS]
+    rest = [a for a in argv if a not in _LOGGING_FLAGS]
+    command = next((a for a in rest if not a.startswith("-")), None)
+    args = build_parser(command).parse_args([*flags, *rest])
+    setup_logging(args.verbose, args.quiet)
+    from guidance.contracts.scenario import ScenarioError
+
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"swarm-guidance {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        # The reader went away (``swarm-guidance ... | head``): not an error of ours.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0

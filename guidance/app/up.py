@@ -1,0 +1,383 @@
+"""``swarm-guidance up [SCENARIO]``: the whole stack, locally, under one supervisor.
+
+The parts run as separate processes, as a user would deploy them, and form one Zenoh
+network on loopback: the supervisor opens a Zenoh router in its own process on a free
+port, and every part connects to it as a client. Started in this order:
+
+1. ``record``  every sample of ``{prefix}/**`` to the run log;
+2. ``sitl``    the stand-in vehicles (UDP ports chosen free) and the world, which holds
+               the target and obstacles at their t = 0 states until every UAV flies;
+3. ``daemon``  the guidance law at ``rates.guidance_hz``;
+4. ``bridge``  one MAVLink link per vehicle: take off, enter OFFBOARD/GUIDED, fly.
+
+While it runs, a live status shows the scenario clock, vehicles per lifecycle phase,
+minimum separation and obstacle clearance so far, mean distance to the target and the
+daemon's tick time. When the scenario ends (or on Ctrl-C, or when a part dies) the parts
+stop in order: the bridge first (its controlled stop lands the vehicles), then the
+daemon, the stand-in and the recorder. Then the run log is summarised and plotted like a
+``simulate`` run. Exit status: 0 passed (or no criteria), 1 criteria failed, 3 a part
+crashed or the stack never came up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from guidance.contracts import wire
+from guidance.contracts.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from guidance.offline.analysis import clearances, pairwise_min
+from guidance.runtime.ports import free_tcp_port, free_udp_base
+from guidance.runtime.signals import stop_child, stop_on_signals
+from guidance.runtime.zenoh_session import router_config
+
+log = logging.getLogger("guidance.up")
+
+# Exit codes
+PASSED, FAILED_CRITERIA, PART_FAILED = 0, 1, 3
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="run the whole stack locally: stand-in, bridge, world, daemon, recorder",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help=f"scenario (default {DEFAULT_SCENARIO})")
+    p.add_argument("--count", type=int, metavar="N", help="override the swarm size")
+    p.add_argument("--out", metavar="DIR", help="where the run log, plot, summary and part logs go "
+                                               "(default runs/<scenario>-up)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+    p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="flavour of every vehicle")
+    p.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="bridge back end")
+    p.add_argument("--speed-up", type=float, metavar="X", help="stand-in clock speed-up (default 1)")
+    p.add_argument("--bringup-timeout", type=float, default=60.0, metavar="S",
+                   help="give up if the vehicles are not all flying after S seconds (default 60)")
+    p.add_argument("--no-status", action="store_true", help="no live status view (log lines instead)")
+    p.set_defaults(func=cmd_up)
+
+
+@dataclass
+class Part:
+    """One child process of the stack, with its log file."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        log.info("started %s (pid %d): %s", self.name, self.proc.pid, " ".join(self.argv[3:]))
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def stop(self, timeout_s: float) -> int | None:
+        """SIGTERM (a controlled stop), then SIGKILL after ``timeout_s``; only our own PID."""
+        if self.proc is None:
+            return None
+        rc = stop_child(self.proc, timeout_s, log=log)
+        self._log.close()
+        log.info("%s stopped (exit %s)", self.name, rc)
+        return rc
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+def _decoded(sample: zenoh.Sample, kind: type):  # noqa: ANN202 - a wire payload or None
+    """The sample's payload decoded as ``kind``; None if malformed (the status view skips it)."""
+    try:
+        return wire.decode(sample.payload.to_bytes(), kind)
+    except wire.WireError:
+        return None
+
+
+@dataclass
+class LiveView:
+    """What the status line shows, fed by Zenoh callbacks that only store the latest sample."""
+
+    scenario: Scenario
+    phases: dict[int, str] = field(default_factory=dict)
+    phase_history: dict[int, list[str]] = field(default_factory=dict)  # each UAV's phases, in order
+    states: dict[int, tuple[float, float]] = field(default_factory=dict)
+    target: tuple[float, float] | None = None
+    obstacles: dict[str, tuple[float, float, float, float, float]] = field(default_factory=dict)
+    world_st: float = 0.0
+    world_running: bool = False
+    world_started: bool = False
+    tick_p50_ms: float | None = None
+    tick_p99_ms: float | None = None
+    min_sep: float = math.inf
+    min_clear: float = math.inf
+    mean_dist: float | None = None
+
+    def on_status(self, s: zenoh.Sample) -> None:
+        m = _decoded(s, wire.VehicleStatus)
+        if m is None:
+            return
+        if self.phases.get(m.id) != m.phase:
+            self.phase_history.setdefault(m.id, []).append(m.phase)
+        self.phases[m.id] = m.phase
+
+    def on_state(self, s: zenoh.Sample) -> None:
+        m = _decoded(s, wire.UavState)
+        if m is None:
+            return
+        self.states[m.id] = (m.x, m.y)
+
+    def on_target(self, s: zenoh.Sample) -> None:
+        m = _decoded(s, wire.Target)
+        if m is None:
+            return
+        self.target = (m.x, m.y)
+
+    def on_obstacle(self, s: zenoh.Sample) -> None:
+        m = _decoded(s, wire.ObstacleState)
+        if m is None:
+            return
+        self.obstacles[m.name] = (m.x, m.y, m.vx, m.vy, m.radius)
+
+    def on_world(self, s: zenoh.Sample) -> None:
+        m = _decoded(s, wire.WorldStatus)
+        if m is None:
+            return
+        self.world_st, self.world_running = m.st, m.running
+        self.world_started = self.world_started or m.running
+
+    def on_metrics(self, s: zenoh.Sample) -> None:
+        m = _decoded(s, wire.Metrics)
+        if m is None:
+            return
+        if m.part == "guidance":
+            p50, p99 = m.values.get("tick_p50_s"), m.values.get("tick_p99_s")
+            if isinstance(p50, (int, float)) and isinstance(p99, (int, float)):
+                self.tick_p50_ms, self.tick_p99_ms = 1e3 * p50, 1e3 * p99
+
+    def update_extrema(self) -> None:
+        """Fold the latest states into the running minima (only while the scenario clock runs)."""
+        if not self.states:
+            return
+        q = np.array(list(self.states.values()))
+        if self.target is not None:
+            self.mean_dist = float(np.mean(np.hypot(*(q - np.array(self.target)).T)))
+        if not self.world_running:
+            return
+        self.min_sep = min(self.min_sep, pairwise_min(q))
+        if self.obstacles:
+            self.min_clear = min(self.min_clear, float(clearances(q, np.array(list(self.obstacles.values()))).min()))
+
+    def line(self) -> str:
+        phases = Counter(self.phases.values())
+        phase_text = " ".join(f"{k}:{v}" for k, v in sorted(phases.items())) or "waiting for vehicles"
+        clock = f"t={self.world_st:6.2f}/{self.scenario.run.duration_s:.1f}s" + ("" if self.world_running else
+                                                                                  " (held)" if not self.world_started else " (done)")
+
+        def m(x: float | None) -> str:
+            return "-" if x is None or math.isinf(x) else f"{x:.3f}m"
+
+        tick = "-" if self.tick_p50_ms is None else f"{self.tick_p50_ms:.2f}/{self.tick_p99_ms:.2f}ms"
+        return (f"{clock} | {phase_text} | min sep {m(self.min_sep)} | min clear {m(self.min_clear)} | "
+                f"mean dist {m(self.mean_dist)} | tick p50/p99 {tick}")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "guidance", *args]
+
+
+class LocalStack:
+    """The parts of one local run: a router in this process, and record, sitl, daemon, bridge.
+
+    ``cmd_up`` drives it; tests use it directly to kill and restart parts mid-flight.
+    """
+
+    ORDER = ("record", "sitl", "daemon", "bridge")
+
+    def __init__(self, sc: Scenario, out_dir: Path, autopilot: str | None = None, backend: str | None = None,
+                 speed_up: float | None = None, record: bool = True) -> None:
+        self.sc = sc
+        self.out_dir = out_dir
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.run_log = out_dir / "run.mcap"
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        zenoh_args = ["--mode", "client", "--connect", self.endpoint]
+        scenario_arg, count = sc.path, ["--count", str(sc.count)]
+        self.udp_base = free_udp_base(sc.count)
+        vehicles = []
+        for i, uid in enumerate(sc.uav_ids()):
+            vehicles += ["--vehicle", f"{uid}=udpin:127.0.0.1:{self.udp_base + i}"]
+        sitl_args = ["--port-base", str(self.udp_base), "--hold-until-flying"]
+        if autopilot:
+            sitl_args += ["--autopilot", autopilot]
+        if speed_up:
+            sitl_args += ["--speed-up", str(speed_up)]
+        bridge_args = ["--only-listed", *vehicles]
+        if backend:
+            bridge_args += ["--backend", backend]
+        argv = {
+            "record": _cli("-q", "record", scenario_arg, "--out", str(self.run_log), *zenoh_args),
+            "sitl": _cli("sitl", scenario_arg, *count, *sitl_args, *zenoh_args),
+            "daemon": _cli("daemon", scenario_arg, *count, *zenoh_args),
+            "bridge": _cli("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
+        }
+        names = [n for n in self.ORDER if record or n != "record"]
+        self.parts = {n: Part(n, argv[n], out_dir / f"{n}.log") for n in names}
+        self.view = LiveView(sc)
+        self.session: zenoh.Session | None = None
+        self._subs: list = []
+
+    def start(self) -> None:
+        """Open the router and start every part, the recorder first."""
+        self.session = zenoh.open(router_config([self.endpoint]))
+        prefix, v = self.sc.prefix, self.view
+        for key, cb in ((f"{prefix}/status/*", v.on_status), (f"{prefix}/state/*", v.on_state),
+                        (f"{prefix}/target", v.on_target), (f"{prefix}/obstacle/*", v.on_obstacle),
+                        (f"{prefix}/world", v.on_world), (f"{prefix}/metrics/**", v.on_metrics)):
+            self._subs.append(self.session.declare_subscriber(key, cb))
+        log.info("Zenoh router on %s; run directory %s", self.endpoint, self.out_dir)
+        for part in self.parts.values():
+            part.start()
+            if part.name == "record":
+                time.sleep(0.5)  # let the recorder subscribe before anything is published
+
+    def restart(self, name: str) -> None:
+        """Start a part again (after it died or was killed), with the same arguments and log."""
+        old = self.parts[name]
+        if old.returncode is None:
+            raise RuntimeError(f"{name} is still running")
+        part = Part(name, old.argv, old.log_path.with_name(f"{name}-restart{old.log_path.suffix}"))
+        self.parts[name] = part
+        part.start()
+
+    def shutdown(self) -> None:
+        """Stop in order: bridge (lands the vehicles), daemon, stand-in, recorder; close the router."""
+        for name, timeout in (("bridge", 60.0), ("daemon", 10.0), ("sitl", 10.0), ("record", 10.0)):
+            if name in self.parts:
+                self.parts[name].stop(timeout)
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def crashed(self) -> list[str]:
+        return [p.name for p in self.parts.values() if p.returncode not in (0, None)]
+
+    def summarize(self) -> dict:
+        """Summary and plot of the recorded run, as ``simulate`` gives them."""
+        from guidance.logs.runlog import read_run_log
+        from guidance.offline.analysis import series_from_log, summarize
+        from guidance.offline.plot import plot_run
+
+        series = series_from_log(read_run_log(self.run_log))
+        summary = summarize(series, self.sc.criteria, self.sc.run.capture_radius_m)
+        plot = self.out_dir / "plot.png"
+        plot_run(series, plot, title=f"{self.sc.name} (up: live stack)", r=self.sc.law.r, rho0=self.sc.law.rho0)
+        summary.update({"scenario": self.sc.name, "run_log": str(self.run_log), "plot": str(plot)})
+        return summary
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from guidance.app.offline import format_summary
+
+    sc = load_scenario(args.scenario, count=args.count)
+    stack = LocalStack(sc, Path(args.out or f"runs/{sc.name}-up"), args.autopilot, args.backend, args.speed_up)
+    failure: str | None = None
+    with stop_on_signals(log) as stop:
+        try:
+            stack.start()
+            failure = _supervise(stack.parts, stack.view, sc, stop, args)
+        finally:
+            stack.shutdown()
+    crashed = stack.crashed()
+    if crashed and failure is None:
+        failure = f"{', '.join(crashed)} exited with an error"
+    summary: dict = {"scenario": sc.name, "run_log": str(stack.run_log)}
+    try:
+        summary.update(stack.summarize())
+    except (OSError, ValueError) as exc:
+        failure = failure or f"no usable run log: {exc}"
+    summary["failure"] = failure
+    summary["interrupted"] = stop.is_set()
+    (stack.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    elif "final_distance_m" in summary:
+        print(format_summary(summary, sc.name))
+        print(f"  run log               {stack.run_log}\n  plot                  {summary.get('plot')}")
+    if failure:
+        print(f"swarm-guidance up: {failure} (part logs in {stack.out_dir})", file=sys.stderr)
+        for p in stack.parts.values():
+            if p.name in crashed:
+                print(f"--- {p.name} log tail:\n{p.tail()}", file=sys.stderr)
+        return PART_FAILED
+    return FAILED_CRITERIA if summary.get("passed") is False else PASSED
+
+
+def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threading.Event,
+               args: argparse.Namespace) -> str | None:
+    """Watch the run until the scenario ends, a part dies, bring-up times out, or a signal.
+
+    Returns the failure, or None. On a terminal the status is one live line (rich); the
+    parts' own output goes to their log files, so nothing else writes to the terminal
+    while it is shown.
+    """
+    live = None
+    if not args.no_status and sys.stderr.isatty():
+        from rich.console import Console
+        from rich.live import Live
+
+        live = Live(console=Console(stderr=True), refresh_per_second=4, transient=False)
+        live.start()
+    started = time.monotonic()
+    last_line = 0.0
+    speed_up = args.speed_up or sc.sitl.speed_up
+    failure: str | None = None
+    try:
+        while not stop.wait(0.25):
+            view.update_extrema()
+            now = time.monotonic()
+            if live is not None:
+                live.update(view.line())
+            elif now - last_line >= 5.0:
+                log.info("%s", view.line())
+                last_line = now
+            dead = [p for p in parts.values() if p.returncode is not None]
+            if dead:
+                failure = f"{dead[0].name} exited unexpectedly (exit {dead[0].returncode})"
+                break
+            if not view.world_started and now - started > args.bringup_timeout:
+                failure = (f"the vehicles were not all flying after {args.bringup_timeout:.0f} s "
+                           f"(phases: {dict(Counter(view.phases.values()))})")
+                break
+            if view.world_started and not view.world_running:
+                break
+            if view.world_started and now - started > args.bringup_timeout + sc.run.duration_s / speed_up + 30:
+                failure = "the scenario clock did not finish in time"
+                break
+    finally:
+        if live is not None:
+            live.update(view.line())
+            live.stop()
+    if stop.is_set():
+        log.info("interrupted at t = %.2f s: stopping the stack in order", view.world_st)
+    elif failure is None:
+        log.info("scenario finished at t = %.2f s; stopping the stack (the vehicles land)", view.world_st)
+    return failure

@@ -1,0 +1,459 @@
+"""The Zenoh payloads: versioned msgspec schemas, encode, and validated decode.
+
+Payloads are JSON objects put with the encoding ``application/json;swarm-guidance/<kind>/<v>``;
+units are metres, m/s and seconds in the swarm frame. The keys they travel on are in
+:mod:`guidance.contracts.keys`; the key space and payload table is in docs/architecture.md.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from typing import Annotated, Literal, NamedTuple, TypeVar
+
+import msgspec
+import numpy as np
+
+from guidance import law
+
+__all__ = [
+    "WireError",
+    "UavState",
+    "Setpoint",
+    "StateBatch",
+    "SetpointBatch",
+    "TickInputs",
+    "Target",
+    "ObstacleState",
+    "VehicleStatus",
+    "WorldStatus",
+    "Metrics",
+    "encode",
+    "decode",
+    "encoding_of",
+    "StateColumns",
+    "decode_state_batch",
+    "encode_setpoint_batch",
+    "MAX_POSITION_M",
+    "MAX_SPEED_MPS",
+    "HOLD",
+    "BRANCH_NAMES",
+    "BRANCH_CODES",
+]
+
+# Beyond these a payload is "absurd" and dropped: a sign of a unit or frame bug upstream.
+# A setpoint's branch: the law's two (codes law.TRACKING, law.REPELLING) and the daemon's
+# zero-velocity hold. SetpointBatch carries the code, Setpoint the name.
+HOLD = 2
+BRANCH_NAMES: tuple[str, ...] = (*law.BRANCH_NAMES, "hold")
+BRANCH_CODES: dict[str, int] = {name: code for code, name in enumerate(BRANCH_NAMES)}
+Branch = Literal["tracking", "repelling", "hold"]
+assert BRANCH_NAMES == Branch.__args__  # the schema's Literal and the codes name the same branches
+
+MAX_POSITION_M = 1.0e7  # m, about the Earth's diameter
+MAX_SPEED_MPS = 1.0e3  # m/s, Mach 3
+MAX_RADIUS_M = 1.0e6
+
+Id = Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]
+Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+
+
+class WireError(ValueError):
+    """A payload that fails decoding; ``reason`` is a short category for counters."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def _bounded(obj: msgspec.Struct, positions: tuple[str, ...], speeds: tuple[str, ...]) -> None:
+    for name in obj.__struct_fields__:
+        value = getattr(obj, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"non_finite: `{name}` is {value}")
+    for name in positions:
+        if abs(getattr(obj, name)) > MAX_POSITION_M:
+            raise ValueError(f"magnitude: `{name}` beyond {MAX_POSITION_M:g} m")
+    for name in speeds:
+        if abs(getattr(obj, name)) > MAX_SPEED_MPS:
+            raise ValueError(f"magnitude: `{name}` beyond {MAX_SPEED_MPS:g} m/s")
+
+
+class _Payload(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """Base of every payload: version and sender time (Unix s)."""
+
+    v: int = 1
+    t: float
+
+    KIND = ""
+    VERSION = 1
+
+    def __post_init__(self) -> None:
+        if self.v != self.VERSION:
+            raise ValueError(f"version: {self.KIND} v{self.v} is not understood (this build reads v{self.VERSION})")
+        if not math.isfinite(self.t):
+            raise ValueError(f"non_finite: `t` is {self.t}")
+
+
+class UavState(_Payload, kw_only=True):
+    """One UAV's state in the swarm frame (m, m/s; z down), from its adapter."""
+
+    KIND = "state"
+    id: Id
+    x: float
+    y: float
+    z: float = 0.0
+    vx: float
+    vy: float
+    vz: float = 0.0
+    mode: str = ""
+    armed: bool = False
+    rx_t: float | None = None  # when the adapter received the telemetry (Unix s)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, ("x", "y", "z"), ("vx", "vy", "vz"))
+
+
+class Setpoint(_Payload, kw_only=True):
+    """One UAV's planar velocity setpoint (m/s, swarm frame) from the daemon's tick ``t``.
+
+    branch: the law's branch ("tracking", "repelling"), or "hold" when the daemon commands
+    zero velocity for a reason (``reason``, e.g. "target stale").
+    input_age_s: age at the tick of the oldest input used (state, target, obstacles), s.
+    """
+
+    KIND = "setpoint"
+    id: Id
+    vx: float
+    vy: float
+    branch: Branch
+    input_age_s: float = 0.0
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, (), ("vx", "vy", "input_age_s"))
+
+
+class Target(_Payload, kw_only=True):
+    """The target's position and velocity; ``st`` is the scenario clock, if there is one."""
+
+    KIND = "target"
+    x: float
+    y: float
+    vx: float
+    vy: float
+    st: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, ("x", "y"), ("vx", "vy"))
+
+
+class ObstacleState(_Payload, kw_only=True):
+    """A circular obstacle: centre, velocity and radius (m, m/s)."""
+
+    KIND = "obstacle"
+    name: Name
+    x: float
+    y: float
+    vx: float
+    vy: float
+    radius: Annotated[float, msgspec.Meta(ge=0)]
+    st: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _bounded(self, ("x", "y"), ("vx", "vy"))
+        if self.radius > MAX_RADIUS_M:
+            raise ValueError(f"magnitude: `radius` beyond {MAX_RADIUS_M:g} m")
+
+
+class _Columns(_Payload, kw_only=True):
+    ids: list[Id]
+
+    def _check_columns(self, names: tuple[str, ...], positions: tuple[str, ...], speeds: tuple[str, ...]) -> None:
+        n = len(self.ids)
+        for name in names:
+            col = getattr(self, name)
+            if len(col) != n:
+                raise ValueError(f"schema: column `{name}` has {len(col)} values for {n} ids")
+            if not all(map(math.isfinite, col)):  # map/max run in C: a 10,000-row batch is checked in ~1 ms
+                raise ValueError(f"non_finite: column `{name}`")
+            limit = MAX_POSITION_M if name in positions else MAX_SPEED_MPS if name in speeds else math.inf
+            if col and max(map(abs, col)) > limit:
+                raise ValueError(f"magnitude: column `{name}` beyond {limit:g}")
+
+
+class StateBatch(_Columns, kw_only=True):
+    """Many UAV states in one message, as columns (same units as UavState)."""
+
+    KIND = "state-batch"
+    x: list[float]
+    y: list[float]
+    z: list[float]
+    vx: list[float]
+    vy: list[float]
+    vz: list[float]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_columns(("x", "y", "z", "vx", "vy", "vz"), ("x", "y", "z"), ("vx", "vy", "vz"))
+
+
+class SetpointBatch(_Columns, kw_only=True):
+    """A shard's setpoints in one message; branch per UAV is 0 tracking, 1 repelling, 2 hold."""
+
+    KIND = "setpoint-batch"
+    vx: list[float]
+    vy: list[float]
+    branch: list[Annotated[int, msgspec.Meta(ge=0, le=2)]]
+    input_age_s: list[float]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_columns(("vx", "vy", "input_age_s"), (), ("vx", "vy"))
+        if len(self.branch) != len(self.ids):
+            raise ValueError("schema: column `branch` length differs from `ids`")
+
+
+class TickInputs(_Payload, kw_only=True):
+    """Which input samples one daemon tick used, so that ``check`` can select exactly those.
+
+    Put by a daemon shard once per tick on ``{prefix}/inputs/{shard}``, right after the
+    tick's setpoints. ``t`` is the tick time, the ``t`` of that tick's setpoints. Every
+    other time here is a sample's own ``t`` (its sender's stamp), which names the sample in
+    a log; JSON floats round-trip exactly, so stamps compare with ``==``. Ages are the
+    receiver's (the daemon's clock), used for dead reckoning.
+
+    id_runs:   the UAVs in the law's computation, in the law's row order, as runs of
+               consecutive ids: ``[first, count, first, count, ...]`` lists ``first``,
+               ``first + 1``, ... ``first + count - 1`` (a batch of ids 1..10,000 is
+               ``[1, 10000]``).
+    state_t, state_n: the stamps of the states used, run-length coded in that same order:
+               the next ``state_n[k]`` UAVs used samples stamped ``state_t[k]``.
+    extrapolated, extrapolated_age_s: the UAVs whose state was dead-reckoned, and the
+               age used: position = x + vx * age (stale_s < age <= 2 stale_s).
+    target_t:  the stamp of the target sample used; None when the tick held (``reason``).
+    obstacles, obstacle_t, obstacle_age_s: the obstacles in the law's row order, the stamp
+               of each sample used, and the dead-reckoning age used (0: as received).
+    """
+
+    KIND = "tick-inputs"
+    shard: str
+    id_runs: list[Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]]
+    state_t: list[float]
+    state_n: list[Annotated[int, msgspec.Meta(ge=1)]]
+    extrapolated: list[Id] = msgspec.field(default_factory=list)
+    extrapolated_age_s: list[float] = msgspec.field(default_factory=list)
+    target_t: float | None = None
+    reason: str = ""
+    obstacles: list[Name] = msgspec.field(default_factory=list)
+    obstacle_t: list[float] = msgspec.field(default_factory=list)
+    obstacle_age_s: list[float] = msgspec.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        runs = self.id_runs
+        if len(runs) % 2:
+            raise ValueError("schema: `id_runs` must hold (first, count) pairs")
+        firsts, counts = runs[0::2], runs[1::2]  # min/max run in C: 10,000 runs are checked in ~0.2 ms
+        if counts and (min(counts) < 1 or (max(firsts) + max(counts) > 2**31
+                                           and max(map(operator.add, firsts, counts)) > 2**31)):
+            raise ValueError("schema: `id_runs` has an empty run or an id out of range")
+        if len(self.state_t) != len(self.state_n) or sum(self.state_n) != sum(counts):
+            raise ValueError("schema: `state_t`/`state_n` do not cover the ids")
+        if len(self.extrapolated) != len(self.extrapolated_age_s):
+            raise ValueError("schema: `extrapolated_age_s` length differs from `extrapolated`")
+        if not (len(self.obstacles) == len(self.obstacle_t) == len(self.obstacle_age_s)):
+            raise ValueError("schema: obstacle columns differ in length")
+        for name in ("state_t", "extrapolated_age_s", "obstacle_t", "obstacle_age_s"):
+            if not all(map(math.isfinite, getattr(self, name))):
+                raise ValueError(f"non_finite: column `{name}`")
+        if self.target_t is not None and not math.isfinite(self.target_t):
+            raise ValueError("non_finite: `target_t`")
+
+    def ids(self) -> list[int]:
+        """The UAV ids in the law's row order (``id_runs`` expanded)."""
+        out: list[int] = []
+        runs = self.id_runs
+        for first, count in zip(runs[0::2], runs[1::2]):
+            out.extend(range(first, first + count))
+        return out
+
+    def stamps(self) -> list[float]:
+        """The state stamp of each UAV of :meth:`ids` (``state_t`` expanded)."""
+        out: list[float] = []
+        for t, n in zip(self.state_t, self.state_n):
+            out.extend([t] * n)
+        return out
+
+
+class VehicleStatus(_Payload, kw_only=True):
+    """An adapter's lifecycle phase for one vehicle (see docs/bridge.md)."""
+
+    KIND = "status"
+    id: Id
+    phase: str
+    detail: str = ""
+    mode: str = ""
+    armed: bool = False
+
+
+class WorldStatus(_Payload, kw_only=True):
+    """The world's clock: scenario time ``st`` (s), and whether it is running or held at 0."""
+
+    KIND = "world"
+    st: float
+    running: bool
+    duration_s: float
+
+
+class Metrics(_Payload, kw_only=True):
+    """Free-form numeric metrics of a part (counters, tick times in s)."""
+
+    KIND = "metrics"
+    part: str
+    values: dict[str, float | int | str | dict[str, int]]
+
+
+P = TypeVar("P", bound=_Payload)
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(payload: _Payload) -> bytes:
+    """JSON bytes of a payload."""
+    return _encoder.encode(payload)
+
+
+def encoding_of(kind: type[_Payload]) -> str:
+    """The Zenoh encoding string a payload type is put with."""
+    return f"application/json;swarm-guidance/{kind.KIND}/{kind.VERSION}"
+
+
+def decode(data: bytes | bytearray | memoryview, kind: type[P]) -> P:
+    """Decode and validate one payload; raise WireError with a reason for counters.
+
+    Reasons: ``encoding`` (not JSON), ``schema`` (missing or mistyped field), ``non_finite``,
+    ``magnitude``, ``version``.
+    """
+    dec = _decoders.get(kind)
+    if dec is None:
+        dec = _decoders[kind] = msgspec.json.Decoder(kind)
+    try:
+        return dec.decode(data)
+    except msgspec.ValidationError as exc:
+        text = str(exc)
+        for reason in ("non_finite", "magnitude", "version", "schema"):
+            if text.startswith(reason + ": "):
+                return _raise(reason, text[len(reason) + 2 :])
+        return _raise("schema", text)
+    except msgspec.DecodeError as exc:
+        return _raise("encoding", str(exc))
+    except RecursionError:  # msgspec skips unknown fields recursively: deep nesting raises this
+        return _raise("encoding", "nesting too deep")
+
+
+
+# ----------------------------------------------------------------------------- batch fast paths
+# A 10,000-row batch validated in Python (StateBatch.__post_init__: map/max over lists) costs
+# ~10 ms a message; these decode and encode the same bytes with the same checks in numpy.
+class _StateBatchLists(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """StateBatch's fields and types without its Python checks (done in numpy by decode_state_batch)."""
+
+    v: int = 1
+    t: float
+    ids: list[Id]
+    x: list[float]
+    y: list[float]
+    z: list[float]
+    vx: list[float]
+    vy: list[float]
+    vz: list[float]
+
+
+class StateColumns(NamedTuple):
+    """A validated StateBatch as numpy columns: ids (N,) int64, the rest (N,) float64."""
+
+    t: float
+    ids: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    vz: np.ndarray
+
+
+def _check_array(name: str, col: list, n: int, limit: float) -> np.ndarray:
+    if len(col) != n:
+        _raise("schema", f"column `{name}` has {len(col)} values for {n} ids")
+    a = np.array(col, dtype=np.float64)
+    if not np.isfinite(a).all():
+        _raise("non_finite", f"column `{name}`")
+    if n and np.abs(a).max() > limit:
+        _raise("magnitude", f"column `{name}` beyond {limit:g}")
+    return a
+
+
+def decode_state_batch(data: bytes | bytearray | memoryview) -> StateColumns:
+    """``decode(data, StateBatch)`` as numpy columns: the same checks, in the same order, and
+    the same WireError reasons and details, at a fraction of the cost for large batches."""
+    b = decode(data, _StateBatchLists)
+    if b.v != StateBatch.VERSION:
+        _raise("version", f"{StateBatch.KIND} v{b.v} is not understood (this build reads v{StateBatch.VERSION})")
+    if not math.isfinite(b.t):
+        _raise("non_finite", f"`t` is {b.t}")
+    n = len(b.ids)
+    cols = [_check_array(name, getattr(b, name), n, MAX_POSITION_M if name in ("x", "y", "z") else MAX_SPEED_MPS)
+            for name in ("x", "y", "z", "vx", "vy", "vz")]
+    return StateColumns(b.t, np.array(b.ids, dtype=np.int64), *cols)
+
+
+class _SetpointBatchLists(msgspec.Struct, kw_only=True):
+    """SetpointBatch's fields in its order, without its Python checks: encodes to the same bytes."""
+
+    v: int = 1
+    t: float
+    ids: list[int]
+    vx: list[float]
+    vy: list[float]
+    branch: list[int]
+    input_age_s: list[float]
+
+
+def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
+                          input_age_s: np.ndarray) -> bytes:
+    """The bytes of ``encode(SetpointBatch(t=t, ids=..., ...))`` from numpy columns.
+
+    Checked as SetpointBatch checks them (same ValueError): lengths, finite values, speeds.
+    """
+    if not math.isfinite(t):
+        raise ValueError(f"non_finite: `t` is {t}")
+    n = len(ids)
+    vx, vy, input_age_s = (np.asarray(c, dtype=np.float64) for c in (vx, vy, input_age_s))
+    ok = vx.shape == vy.shape == input_age_s.shape == (n,) and (
+        n == 0 or (np.isfinite(input_age_s).all() and np.abs(vx).max() <= MAX_SPEED_MPS
+                   and np.abs(vy).max() <= MAX_SPEED_MPS))  # numpy max propagates NaN
+    columns = (("vx", vx, MAX_SPEED_MPS), ("vy", vy, MAX_SPEED_MPS), ("input_age_s", input_age_s, math.inf))
+    for name, a, limit in columns:
+        if ok:
+            break  # (NaN fails the <= above, so a non-finite speed is caught here, with its reason)
+        if len(a) != n:
+            raise ValueError(f"schema: column `{name}` has {len(a)} values for {n} ids")
+        if not np.isfinite(a).all():
+            raise ValueError(f"non_finite: column `{name}`")
+        if n and np.abs(a).max() > limit:
+            raise ValueError(f"magnitude: column `{name}` beyond {limit:g}")
+    if len(branch) != n:
+        raise ValueError("schema: column `branch` length differs from `ids`")
+    return _encoder.encode(_SetpointBatchLists(
+        v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).tolist(), vx=vx.tolist(), vy=vy.tolist(),
+        branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist()))
+
+def _raise(reason: str, detail: str):  # noqa: ANN202 - never returns
+    raise WireError(reason, detail)

@@ -1,0 +1,291 @@
+"""The daemon's inputs: the latest valid sample of every UAV, the target and each obstacle.
+
+Zenoh callbacks run on the session's receive thread, and a slow one stalls every key of
+the session (``zenoh-facts.md``). So a callback here does the least it can: it keeps the
+raw payload and its receipt time (receiver's clock) in a dict keyed by the Zenoh key,
+overwriting any sample of that key not yet read. The tick then calls :meth:`Inputs.drain`,
+which decodes each pending payload once through :func:`guidance.wire.decode` and stores
+the valid ones in column arrays the law can use directly.
+
+A payload that fails decoding, or whose key does not match its content (``state/7``
+carrying id 8, ``obstacle/a`` carrying name ``b``), is dropped, counted by reason and
+logged once per key; the previous valid sample of that key stays in force. A sample
+overwritten before the tick read it is counted as ``superseded``, not decoded: only the
+newest sample of a key can be used, and decoding the older ones would cost CPU for
+nothing. Staleness is judged on the receipt time, never on the sender's ``t``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
+
+__all__ = ["Inputs", "StateTable", "KIND_STATE", "KIND_BATCH", "KIND_TARGET", "KIND_OBSTACLE"]
+
+log = logging.getLogger("guidance.ingest")
+
+KIND_STATE = "state"
+KIND_BATCH = "states"
+KIND_TARGET = "target"
+KIND_OBSTACLE = "obstacle"
+
+# Malformed keys are logged once each; past this many distinct keys, once more in all.
+_MAX_LOGGED_KEYS = 10_000
+
+
+class StateTable:
+    """Latest valid state of every UAV heard of, as growable columns.
+
+    ``ids[k]``, ``pos[k]`` (m), ``vel[k]`` (m/s), ``rx[k]`` (receipt time, s on the
+    receiver's clock) and ``t[k]`` (the sample's own stamp, its sender's ``t``, which names
+    the sample in a run log) describe slot k; ``slot`` maps a UAV id to its slot. Slots are
+    never reused, so a restarted daemon and a running one agree on nothing but ids.
+    """
+
+    def __init__(self, capacity: int = 64) -> None:
+        self.slot: dict[int, int] = {}
+        self.n = 0
+        self._ids = np.zeros(capacity, dtype=np.int64)
+        self._pos = np.zeros((capacity, 2))
+        self._vel = np.zeros((capacity, 2))
+        self._rx = np.full(capacity, -np.inf)
+        self._t = np.zeros(capacity)
+
+    def _grow(self, need: int) -> None:
+        cap = self._ids.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        self._ids = np.concatenate([self._ids, np.zeros(new - cap, dtype=np.int64)])
+        self._pos = np.concatenate([self._pos, np.zeros((new - cap, 2))])
+        self._vel = np.concatenate([self._vel, np.zeros((new - cap, 2))])
+        self._rx = np.concatenate([self._rx, np.full(new - cap, -np.inf)])
+        self._t = np.concatenate([self._t, np.zeros(new - cap)])
+
+    def slots_for(self, ids: np.ndarray) -> np.ndarray:
+        """Slots of ``ids``, creating slots for ids not seen before."""
+        out = np.empty(ids.shape[0], dtype=np.int64)
+        new = []
+        for k, uav in enumerate(ids.tolist()):
+            s = self.slot.get(uav)
+            if s is None:
+                s = self.slot[uav] = self.n + len(new)
+                new.append(uav)
+            out[k] = s
+        if new:
+            self._grow(self.n + len(new))
+            self._ids[self.n : self.n + len(new)] = new
+            self.n += len(new)
+        return out
+
+    def update(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray,
+               t: float | np.ndarray = 0.0) -> None:
+        """Store rows (unique ids) received at ``rx``, stamped ``t``; a row older than the stored one is ignored."""
+        self.update_slots(self.slots_for(ids), pos, vel, rx, t)
+
+    def update_slots(self, slots: np.ndarray, pos: np.ndarray, vel: np.ndarray, rx: float | np.ndarray,
+                     t: float | np.ndarray = 0.0) -> None:
+        """Like :meth:`update`, for rows whose slots are known."""
+        if np.ndim(rx) == 0:
+            # One receipt time for every row (a batch): one comparison decides for all.
+            # Rows are newer than what they replace unless a later sample of the same UAV
+            # came by another key (rare): then fall back to row-wise selection.
+            stored = self._rx[slots]
+            if slots.shape[0] and stored.max() <= rx:
+                self._pos[slots] = pos
+                self._vel[slots] = vel
+                self._rx[slots] = rx
+                self._t[slots] = t
+                return
+        rx = np.broadcast_to(np.asarray(rx, dtype=np.float64), slots.shape)
+        t = np.broadcast_to(np.asarray(t, dtype=np.float64), slots.shape)
+        newer = self._rx[slots] <= rx
+        slots = slots[newer]
+        self._pos[slots] = pos[newer]
+        self._vel[slots] = vel[newer]
+        self._rx[slots] = rx[newer]
+        self._t[slots] = t[newer]
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self._ids[: self.n]
+
+    @property
+    def pos(self) -> np.ndarray:
+        return self._pos[: self.n]
+
+    @property
+    def vel(self) -> np.ndarray:
+        return self._vel[: self.n]
+
+    @property
+    def rx(self) -> np.ndarray:
+        return self._rx[: self.n]
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._t[: self.n]
+
+
+@dataclass
+class Latest:
+    """One decoded sample and its receipt time (receiver's clock, s)."""
+
+    payload: object
+    rx: float
+
+
+class Inputs:
+    """Latest-sample store fed by Zenoh callbacks and drained by the tick.
+
+    keys:  the wire key space (``Keys``) the samples come from.
+    clock: the receiver's clock (s), read once per sample at receipt.
+    """
+
+    def __init__(self, keys: Keys, clock: Callable[[], float] = time.monotonic) -> None:
+        self.keys = keys
+        self.clock = clock
+        self.states = StateTable()
+        self.target: Latest | None = None
+        self.obstacles: dict[str, Latest] = {}
+        self.received: Counter[str] = Counter()  # samples per input kind
+        self.dropped: Counter[str] = Counter()  # malformed, by reason
+        self.superseded = 0  # overwritten before the tick read them
+        self.decoded = 0
+        self._pending: dict[tuple[str, str], tuple[bytes, float]] = {}
+        self._lock = threading.Lock()
+        self._batch_slots: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._logged_keys: set[str] = set()
+        self._log_overflow = False
+
+    # ------------------------------------------------------------------ callbacks
+    # Each runs on the Zenoh receive thread: one clock read, one dict store, no decoding.
+    # The lock is held for a dict store only; it keeps the tick's swap in drain() from
+    # racing a store into the dict being decoded.
+    def _store(self, kind: str, sample: object) -> None:
+        rx = self.clock()
+        key = (kind, str(sample.key_expr))  # type: ignore[attr-defined]
+        raw = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        with self._lock:
+            if key in self._pending:
+                self.superseded += 1
+            self._pending[key] = (raw, rx)
+            self.received[kind] += 1
+
+    def on_state(self, sample: object) -> None:
+        self._store(KIND_STATE, sample)
+
+    def on_batch(self, sample: object) -> None:
+        self._store(KIND_BATCH, sample)
+
+    def on_target(self, sample: object) -> None:
+        self._store(KIND_TARGET, sample)
+
+    def on_obstacle(self, sample: object) -> None:
+        self._store(KIND_OBSTACLE, sample)
+
+    def offer(self, kind: str, key: str, payload: bytes, rx: float | None = None) -> None:
+        """Store a raw sample as a callback would (for replay and in-process feeding)."""
+        k = (kind, key)
+        rx = self.clock() if rx is None else rx
+        with self._lock:
+            if k in self._pending:
+                self.superseded += 1
+            self._pending[k] = (bytes(payload), rx)
+            self.received[kind] += 1
+
+    # ------------------------------------------------------------------ the tick's side
+    def drain(self) -> int:
+        """Decode every pending sample and keep the valid ones; return how many were valid."""
+        with self._lock:
+            pending, self._pending = self._pending, {}
+        valid = 0
+        # Single states are gathered and stored in one vectorised update; a row only
+        # replaces one received earlier, so the order of keys here does not matter.
+        ids: list[int] = []
+        rows: list[tuple[float, float, float, float]] = []
+        rxs: list[float] = []
+        ts: list[float] = []
+        last_chunk = self.keys.last_chunk
+        decode, UavState, WireError = wire.decode, wire.UavState, wire.WireError
+        for (kind, key), (raw, rx) in pending.items():
+            try:
+                if kind == KIND_STATE:
+                    s = decode(raw, UavState)
+                    if last_chunk(key) != str(s.id):
+                        raise WireError("key_mismatch", f"payload id {s.id} on key {key}")
+                    ids.append(s.id)
+                    rows.append((s.x, s.y, s.vx, s.vy))
+                    rxs.append(rx)
+                    ts.append(s.t)
+                elif kind == KIND_BATCH:
+                    self._take_batch(key, raw, rx)
+                elif kind == KIND_TARGET:
+                    self.target = Latest(wire.decode(raw, wire.Target), rx)
+                else:
+                    self._take_obstacle(key, raw, rx)
+            except WireError as exc:
+                self._drop(key, exc.reason, exc.detail)
+                continue
+            valid += 1
+        if ids:
+            cols = np.asarray(rows, dtype=np.float64)
+            self.states.update(np.asarray(ids, dtype=np.int64), cols[:, 0:2], cols[:, 2:4], np.asarray(rxs),
+                               np.asarray(ts))
+        self.decoded += valid
+        return valid
+
+    def _take_batch(self, key: str, raw: bytes, rx: float) -> None:
+        b = wire.decode_state_batch(raw)  # = wire.decode(raw, StateBatch), checked in numpy
+        ids = b.ids
+        # A source usually sends the same ids in the same order: reuse its checked slots.
+        cached = self._batch_slots.get(key)
+        if cached is not None and np.array_equal(cached[0], ids):
+            slots = cached[1]
+        else:
+            if np.unique(ids).shape[0] != ids.shape[0]:
+                raise wire.WireError("schema", "a state batch lists the same id twice")
+            slots = self.states.slots_for(ids)
+            if len(self._batch_slots) < 1024:
+                self._batch_slots[key] = (ids, slots)
+        pos = np.stack([b.x, b.y], axis=1)
+        vel = np.stack([b.vx, b.vy], axis=1)
+        self.states.update_slots(slots, pos.reshape(-1, 2), vel.reshape(-1, 2), rx, b.t)
+
+    def _take_obstacle(self, key: str, raw: bytes, rx: float) -> None:
+        o = wire.decode(raw, wire.ObstacleState)
+        if self.keys.last_chunk(key) != o.name:
+            raise wire.WireError("key_mismatch", f"obstacle name {o.name!r} on key {key}")
+        self.obstacles[o.name] = Latest(o, rx)
+
+    def _drop(self, key: str, reason: str, detail: str) -> None:
+        with self._lock:
+            self.dropped[reason] += 1
+        if key in self._logged_keys:
+            return
+        if len(self._logged_keys) >= _MAX_LOGGED_KEYS:
+            if not self._log_overflow:
+                self._log_overflow = True
+                log.warning("malformed payloads on more than %d keys; no longer logging new keys", _MAX_LOGGED_KEYS)
+            return
+        self._logged_keys.add(key)
+        log.warning("dropped a malformed payload on %s (%s: %s); further ones on this key are only counted",
+                    key, reason, detail[:200])
+
+    def counters(self) -> dict[str, object]:
+        """A consistent snapshot of the counters (safe from any thread)."""
+        with self._lock:
+            return {"received": dict(self.received), "dropped": dict(self.dropped),
+                    "superseded": self.superseded, "decoded": self.decoded}
+
+    def forget_obstacle(self, name: str) -> None:
+        self.obstacles.pop(name, None)

@@ -1,0 +1,229 @@
+"""``swarm-guidance record``: every Zenoh sample under a prefix, into an MCAP run log.
+
+``swarm-guidance record [SCENARIO] --out PATH [--duration S] [--flush-s S] [--prefix P]``
+
+What is recorded: every sample put on ``{prefix}/**`` (key, payload bytes exactly as
+received, receive time on this host's wall clock in Unix seconds, the sender's time from
+the payload's ``t`` when the payload is one of our JSON payloads, and the Zenoh
+encoding), and every liveliness token change under ``{prefix}/alive/**`` (as an empty
+payload with encoding ``zenoh/liveliness;put`` or ``zenoh/liveliness;delete``). The log
+is the one format ``simulate`` writes (``guidance.runlog``), so ``plot``, ``summary``,
+``replay`` and ``check`` read it alike.
+
+Threads: Zenoh callbacks run on the session's receive thread, and a slow callback stalls
+every key of the session (``zenoh-facts.md``). So the callback only stamps the sample and
+appends it to a deque (atomic under the GIL); a writer thread drains the deque, decodes
+``t`` and writes the log. The writer finishes the chunk in progress and flushes the file
+every ``flush_s`` (default 1 s): a crash loses at most that interval, and the reader
+tolerates the cut tail. SIGINT and SIGTERM stop the subscription, let the writer drain
+what was received, and close the log with its index.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+from guidance.contracts.keys import Keys
+from guidance.logs.runlog import RunLogWriter
+from guidance.runtime.signals import stop_on_signals
+from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
+
+__all__ = ["Recorder", "register", "cmd_record", "LIVELINESS_PUT", "LIVELINESS_DELETE", "sender_time"]
+
+log = logging.getLogger("guidance.record")
+
+LIVELINESS_PUT = "zenoh/liveliness;put"
+LIVELINESS_DELETE = "zenoh/liveliness;delete"
+EXIT_ZENOH = 4
+
+
+class _Stamp(msgspec.Struct):
+    """Only the sender's time of a payload; every other field is ignored."""
+
+    t: float | None = None
+
+
+_stamp_decoder = msgspec.json.Decoder(_Stamp)
+
+
+def sender_time(payload: bytes, encoding: str) -> float | None:
+    """The payload's ``t`` (sender's clock, s) if it is a JSON object that has a finite one."""
+    if not (encoding.startswith("application/json") or encoding.startswith("text/json")):
+        return None
+    try:
+        t = _stamp_decoder.decode(payload).t
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    return t if t is not None and math.isfinite(t) and t >= 0 else None
+
+
+class Recorder:
+    """Record a prefix of one open Zenoh session into a :class:`RunLogWriter`.
+
+    session: open Zenoh session (the caller closes it, after :meth:`stop`).
+    writer:  the run log; :meth:`stop` closes it.
+    clock:   receive-time clock (Unix s).
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str, writer: RunLogWriter, flush_s: float = 1.0,
+                 clock=time.time) -> None:  # noqa: ANN001
+        self.keys = Keys(prefix)
+        self.session = session
+        self.writer = writer
+        self.flush_s = flush_s
+        self.clock = clock
+        self._queue: collections.deque[tuple[str, bytes, str, float]] = collections.deque()
+        self._handles: list[object] = []
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._drain_loop, name="record-writer", daemon=True)
+        self.received = 0
+        self.written = 0
+        self.max_backlog = 0
+        self.error: BaseException | None = None
+
+    # Runs on the Zenoh receive thread: one clock read and one append, nothing else.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.append((str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), self.clock()))
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        kind = LIVELINESS_PUT if sample.kind == zenoh.SampleKind.PUT else LIVELINESS_DELETE
+        self._queue.append((str(sample.key_expr), b"", kind, self.clock()))
+
+    def start(self) -> None:
+        """Start the writer thread, then subscribe (so nothing waits on a missing writer)."""
+        self._thread.start()
+        self._handles.append(self.session.declare_subscriber(self.keys.everything, self._on_sample))
+        self._handles.append(self.session.liveliness().declare_subscriber(
+            f"{self.keys.prefix}/alive/**", self._on_token, history=True))
+
+    def _drain_loop(self) -> None:
+        q, w = self._queue, self.writer
+        last_flush = time.monotonic()
+        dirty = False
+        try:
+            while True:
+                finishing = self._done.is_set()
+                backlog = len(q)
+                if backlog > self.max_backlog:
+                    self.max_backlog = backlog
+                for _ in range(backlog):
+                    key, payload, encoding, rx = q.popleft()
+                    w.write(key, payload, rx, sender_time(payload, encoding), encoding)
+                    self.written += 1
+                    dirty = True
+                now = time.monotonic()
+                if dirty and now - last_flush >= self.flush_s:
+                    w.flush()
+                    last_flush, dirty = now, False
+                if finishing and not q:
+                    return
+                if not q:
+                    self._done.wait(min(0.02, self.flush_s / 4 if self.flush_s > 0 else 0.02))
+        except (OSError, ValueError) as exc:  # disk full, closed file: stop and say so
+            self.error = exc
+            log.error("writing %s failed: %s; recording stopped", w.path, exc)
+
+    def stop(self) -> int:
+        """Unsubscribe, write everything received, close the log; return the sample count."""
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()  # type: ignore[attr-defined]
+            except zenoh.ZError as exc:
+                log.debug("undeclare: %s", exc)
+        self._handles.clear()
+        self._done.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=60.0)
+        if self.error is None:
+            self.writer.close()
+        return self.written
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive() and self.error is None
+
+
+# ----------------------------------------------------------------------------- command
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="record every Zenoh sample of a run into an MCAP run log",
+                       description="Subscribe to {prefix}/** and write every sample (key, payload, receive time, "
+                                   "sender time, encoding) to an MCAP run log, flushed every --flush-s. Stops on "
+                                   "SIGINT/SIGTERM or after --duration, and closes the log cleanly.")
+    p.add_argument("scenario", nargs="?", help="scenario name or file: its prefix and text go into the log "
+                                               "(default: the default scenario, unless --prefix is given)")
+    p.add_argument("--out", metavar="PATH", help="run log to write (default runs/<scenario>-rec-<time>.mcap)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--flush-s", type=float, default=1.0, metavar="S",
+                   help="flush the log at least this often; a crash loses at most this much (default 1 s)")
+    p.add_argument("--prefix", metavar="P", help="Zenoh key prefix to record (default: the scenario's)")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_record)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from guidance.contracts.scenario import DEFAULT_SCENARIO, load_scenario
+
+    if args.flush_s is not None and not (math.isfinite(args.flush_s) and args.flush_s > 0):
+        print(f"swarm-guidance record: --flush-s {args.flush_s}: expected a positive interval", file=sys.stderr)
+        return 2
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"swarm-guidance record: --duration {args.duration}: expected a positive time", file=sys.stderr)
+        return 2
+    if args.scenario:
+        scenario = load_scenario(args.scenario)
+    else:
+        scenario = None if args.prefix else load_scenario(DEFAULT_SCENARIO)
+    prefix = args.prefix or scenario.prefix  # type: ignore[union-attr]
+    try:
+        Keys(prefix)
+    except ValueError as exc:
+        print(f"swarm-guidance record: --prefix: {exc}", file=sys.stderr)
+        return 2
+    name = scenario.name if scenario is not None else prefix.replace("/", "-")
+    out = Path(args.out or f"runs/{name}-rec-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+    meta = {"source": "record", "prefix": prefix, "started_unix": repr(time.time())}
+    if scenario is not None:
+        meta.update(scenario=scenario.name, scenario_path=scenario.path,
+                    scenario_toml=Path(scenario.path).read_text() if scenario.path else "")
+
+    with stop_on_signals(log) as stop:
+        try:
+            session = zenoh.open(config_from_args(args, scenario))
+        except zenoh.ZError as exc:
+            print(f"swarm-guidance record: cannot open the Zenoh session: {exc}", file=sys.stderr)
+            return EXIT_ZENOH
+        try:
+            try:
+                writer = RunLogWriter(out, prefix, meta, flush_s=args.flush_s)
+            except OSError as exc:
+                print(f"swarm-guidance record: cannot write {out}: {exc.strerror}", file=sys.stderr)
+                return 2
+            rec = Recorder(session, prefix, writer, flush_s=args.flush_s)
+            rec.start()
+            log.info("recording %s to %s (flush every %g s)", rec.keys.everything, out, args.flush_s)
+            deadline = math.inf if args.duration is None else time.monotonic() + args.duration
+            # Bounded: ends on a signal, at the deadline, or when the writer fails.
+            while not stop.is_set() and rec.alive:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                stop.wait(min(remaining, 0.5))
+            n = rec.stop()
+        finally:
+            session.close()
+    if rec.error is not None:
+        print(f"swarm-guidance record: {out}: {rec.error}", file=sys.stderr)
+        return 1
+    log.info("recorded %d samples to %s (largest backlog %d)", n, out, rec.max_backlog)
+    print(out)
+    return 0

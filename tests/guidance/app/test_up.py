@@ -1,0 +1,125 @@
+"""The whole stack through ``up``: real processes, real Zenoh, real UDP, all on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from guidance.app.up import LocalStack
+from guidance.contracts.scenario import load_scenario
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"  # a zombie is gone but for its parent's wait
+    except FileNotFoundError:
+        return False
+
+
+def _wait(cond, timeout: float, step: float = 0.1) -> bool:  # noqa: ANN001
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+def _up(scenario: str, out: Path, timeout: float = 240) -> tuple[subprocess.CompletedProcess, dict, list[int]]:
+    proc = subprocess.run([sys.executable, "-m", "guidance", "up", scenario, "--json", "--out", str(out),
+                           "--no-status"], capture_output=True, text=True, timeout=timeout)
+    pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", proc.stderr)]
+    summary = json.loads(proc.stdout) if proc.stdout.strip() else {}
+    return proc, summary, pids
+
+
+def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path) -> None:
+    proc, s, pids = _up("paper-4.2a", tmp_path / "run")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert s["passed"] is True and s["failure"] is None
+    assert s["min_separation_m"] > 0 and s["min_clearance_m"] > 0  # no collision, never inside the obstacle
+    assert s["capture_time_s"] is not None and s["capture_time_s"] < 2.0  # an agent catches the target
+    assert min(s["final_distance_m"]) < 0.2  # and at the end the closest is within r of it
+    assert len(pids) == 4  # record, sitl, daemon, bridge
+    assert not [p for p in pids if _alive(p)]
+    for name in ("run.mcap", "plot.png", "summary.json", "bridge.log", "daemon.log", "sitl.log"):
+        assert (tmp_path / "run" / name).stat().st_size > 0, name
+    # Every vehicle landed in the ordered stop.
+    bridge_log = (tmp_path / "run" / "bridge.log").read_text()
+    assert bridge_log.count("-> landed") == 3, bridge_log[-2000:]
+    # Regression by replay: the recorded live run's setpoints recomputed from its recorded
+    # inputs agree to numerical precision, every tick from the daemon's own input record.
+    chk = subprocess.run([sys.executable, "-m", "guidance", "-q", "check", str(tmp_path / "run" / "run.mcap"),
+                          "--json"], capture_output=True, text=True, timeout=120)
+    c = json.loads(chk.stdout)
+    assert chk.returncode == 0 and c["agrees"] and c["differences"] == 0, c
+    assert c["max_diff_mps"] <= 1e-9 and c["ticks"] > 100 and c["exact_ticks"] == c["ticks"], c
+
+
+def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
+    """20 UAVs through the live stack; minimum separation compared with simulate.
+
+    Offline is run with the stand-in's first-order lag, the daemon's 20 Hz tick and 50 ms
+    of latency (the median input age measured at the daemon is 35 to 40 ms at 20 Hz
+    telemetry, plus the bridge's 20 Hz resend). Tolerance: the live minimum separation must
+    be at least half the offline one and within 1.25 m (half of r = 2.5 m) of it. The live
+    loop is not deterministic (unsynchronised 20 Hz telemetry per vehicle, scheduling on a
+    shared 2-core machine), and a minimum over a 20-body interaction is an extreme value:
+    over repeated runs here it moved between about 1.0 and 1.8 m, against 1.77 m offline.
+    """
+    proc, live, pids = _up("swarm-20", tmp_path / "run", timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not [p for p in pids if _alive(p)]
+    off = subprocess.run([sys.executable, "-m", "guidance", "-q", "simulate", "swarm-20", "--json", "--out", "none",
+                          "--kinematics", "first_order", "--control-hz", "20", "--latency-ms", "50"],
+                         capture_output=True, text=True, timeout=120)
+    offline = json.loads(off.stdout)
+    assert live["passed"] is True and offline["passed"] is True
+    assert live["min_separation_m"] > 0.5  # no collision: the scenario's criterion
+    assert live["min_separation_m"] >= 0.5 * offline["min_separation_m"]
+    assert abs(live["min_separation_m"] - offline["min_separation_m"]) <= 1.25
+    assert min(live["final_distance_m"]) < 5.0  # the target is tracked: it flew 60 m, the front UAV is with it
+
+
+def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> None:
+    base = load_scenario("paper-4.2a")
+    text = Path(base.path).read_text().replace("duration_s = 8.0", "duration_s = 14.0")
+    path = tmp_path / "paper-long.toml"
+    path.write_text(text)
+    sc = load_scenario(path)
+    stack = LocalStack(sc, tmp_path / "run")
+    try:
+        stack.start()
+        v = stack.view
+        assert _wait(lambda: v.world_running, 90), f"never flying: {v.phases}"
+        assert _wait(lambda: v.world_st > 3.0, 20)
+        daemon = stack.parts["daemon"]
+        os.kill(daemon.proc.pid, 9)  # a crash, not a controlled stop
+        daemon.proc.wait(5)
+        # The daemon's liveliness token vanishes with it: the bridges hold (hover in place)
+        # at once; setpoints going stale alone would give hover after stale_s.
+        assert _wait(lambda: all(p in ("hover", "failsafe") for p in v.phases.values()), 5), v.phases
+        time.sleep(0.5)  # braking
+        before = dict(v.states)
+        time.sleep(1.0)
+        moved = {uid: ((x - before[uid][0]) ** 2 + (y - before[uid][1]) ** 2) ** 0.5 for uid, (x, y) in v.states.items()}
+        assert max(moved.values()) < 0.2, moved  # hovering, although the target flies on
+        stack.restart("daemon")
+        assert _wait(lambda: len(v.phases) == 3 and all(p == "flying" for p in v.phases.values()), 20), v.phases
+        assert _wait(lambda: v.world_started and not v.world_running, 30)  # the scenario runs to its end
+    finally:
+        stack.shutdown()
+    assert not stack.crashed(), {n: p.tail() for n, p in stack.parts.items()}
+    assert len(v.phase_history) == 3
+    for uid, history in v.phase_history.items():
+        assert "link_lost" not in history and "error" not in history, (uid, history)  # no vehicle lost
+        held = [i for i, p in enumerate(history) if p in ("hover", "failsafe")]
+        assert held and "flying" in history[held[0]:], (uid, history)  # held, then resumed
+    s = stack.summarize()
+    assert s["passed"] is True, s

@@ -1,0 +1,201 @@
+"""record: real Zenoh on loopback, a real recorder process, real MCAP files read back."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from guidance.app import cli
+from guidance.contracts import wire
+from guidance.contracts.keys import Keys
+from guidance.logs.record import Recorder, sender_time
+from guidance.logs.runlog import RunLogWriter, read_run_log
+from tests.support.router import cli_argv, client, router, wait_matching
+
+PREFIX = "swarm/rec-test"
+KEYS = Keys(PREFIX)
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def _start_recorder(endpoint: str, out: Path, log_path: Path, flush_s: float) -> subprocess.Popen:
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen(cli_argv("record", "--prefix", PREFIX, "--out", str(out), "--flush-s", str(flush_s),
+                                         "--mode", "client", "--connect", endpoint),
+                                stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and "recording" not in log_path.read_text(errors="replace"):
+        if proc.poll() is not None:
+            pytest.fail(f"record exited early: {log_path.read_text()}")
+        time.sleep(0.02)
+    assert "recording" in log_path.read_text(), log_path.read_text()
+    return proc
+
+
+def _publish_states(session: zenoh.Session, n: int) -> list[bytes]:
+    pub = session.declare_publisher(KEYS.state(7), encoding=wire.encoding_of(wire.UavState), congestion_control=BLOCK)
+    assert wait_matching(pub), "the recorder's subscription never reached the publisher"
+    sent = []
+    for k in range(n):
+        payload = wire.encode(wire.UavState(t=1000.0 + k, id=7, x=float(k), y=-float(k), vx=1.0, vy=0.0))
+        pub.put(payload)
+        sent.append(payload)
+    return sent
+
+
+def _stop(proc: subprocess.Popen, sig: int) -> int:
+    os.kill(proc.pid, sig)
+    try:
+        return proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=5)
+
+
+def test_sigterm_loses_nothing_and_closes_the_log(tmp_path: Path) -> None:
+    out, logp = tmp_path / "run.mcap", tmp_path / "record.log"
+    with router() as ep, client(ep) as s:
+        proc = _start_recorder(ep, out, logp, flush_s=0.2)
+        try:
+            sent = _publish_states(s, 2000)
+            time.sleep(0.3)  # in flight on loopback; SIGTERM drains whatever the recorder has received
+            rc = _stop(proc, signal.SIGTERM)
+        finally:
+            if proc.poll() is None:
+                _stop(proc, signal.SIGKILL)
+    assert rc == 0, logp.read_text()
+    rl = read_run_log(out)
+    assert not rl.truncated and rl.problems == []
+    got = [x for x in rl.samples if x.key == KEYS.state(7)]
+    assert [x.payload for x in got] == sent  # every sample, in order, byte for byte
+    assert [x.publish_time_s for x in got] == pytest.approx([1000.0 + k for k in range(2000)])
+    assert all(x.encoding == wire.encoding_of(wire.UavState) for x in got)
+    now = time.time()
+    assert all(now - 120 < x.log_time_s <= now for x in got)  # receive time, Unix s
+    assert rl.metadata["source"] == "record" and rl.metadata["prefix"] == PREFIX
+
+
+def test_a_crash_loses_at_most_the_last_flush_interval(tmp_path: Path) -> None:
+    out, logp = tmp_path / "crash.mcap", tmp_path / "record.log"
+    with router() as ep, client(ep) as s:
+        proc = _start_recorder(ep, out, logp, flush_s=0.2)
+        try:
+            sent = _publish_states(s, 500)
+            time.sleep(1.0)  # several flush intervals
+            rc = _stop(proc, signal.SIGKILL)  # no handler runs: only what was flushed survives
+        finally:
+            if proc.poll() is None:
+                _stop(proc, signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    rl = read_run_log(out)
+    assert rl.truncated  # no summary section: the reader says so and keeps every complete chunk
+    assert [x.payload for x in rl.samples if x.key == KEYS.state(7)] == sent
+
+
+def test_recorder_writes_sender_time_liveliness_and_every_key(tmp_path: Path) -> None:
+    out = tmp_path / "inproc.mcap"
+    with router() as ep, client(ep) as rs, client(ep) as ps:
+        rec = Recorder(rs, PREFIX, RunLogWriter(out, PREFIX, {"source": "record"}, flush_s=0.1), flush_s=0.1)
+        rec.start()
+        try:
+            tp = ps.declare_publisher(KEYS.target, encoding=wire.encoding_of(wire.Target), congestion_control=BLOCK)
+            op = ps.declare_publisher(KEYS.obstacle("o1"), encoding="text/plain", congestion_control=BLOCK)
+            assert wait_matching(tp) and wait_matching(op)
+            tp.put(wire.encode(wire.Target(t=12.5, x=1, y=2, vx=0, vy=0)))
+            op.put(b"not json at all")
+            ps.put("swarm/other/target", b"outside the prefix")
+            token = ps.liveliness().declare_token(KEYS.alive_uav(3))
+            deadline = time.monotonic() + 10
+            while rec.written + len(rec._queue) < 3 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            token.undeclare()
+            time.sleep(0.3)
+        finally:
+            rec.stop()
+    rl = read_run_log(out)
+    by_key = {}
+    for x in rl.samples:
+        by_key.setdefault(x.key, []).append(x)
+    assert by_key[KEYS.target][0].publish_time_s == 12.5
+    o = by_key[KEYS.obstacle("o1")][0]
+    assert o.payload == b"not json at all" and o.encoding == "text/plain"
+    assert o.publish_time_s == o.log_time_s  # no sender time known: the receive time
+    assert "swarm/other/target" not in by_key
+    assert [x.encoding for x in by_key[KEYS.alive_uav(3)]] == ["zenoh/liveliness;put", "zenoh/liveliness;delete"]
+
+
+def test_sender_time() -> None:
+    assert sender_time(b'{"t": 3.5, "x": 1}', "application/json;swarm-guidance/target/1") == 3.5
+    assert sender_time(b'{"t": "no"}', "application/json") is None
+    assert sender_time(b"\xff\xfe", "application/json") is None
+    assert sender_time(b'{"t": 3.5}', "text/plain") is None
+    assert sender_time(b"[1, 2]", "application/json") is None
+
+
+def _publish_synthetic_run(session: zenoh.Session, duration_s: float = 1.0, hz: float = 20.0) -> None:
+    """A short run as the live stack would put it: world, two UAV states, setpoints."""
+    enc = wire.encoding_of
+    pubs = {
+        "target": session.declare_publisher(KEYS.target, encoding=enc(wire.Target), congestion_control=BLOCK),
+        "obs": session.declare_publisher(KEYS.obstacle("rock"), encoding=enc(wire.ObstacleState), congestion_control=BLOCK),
+    }
+    for i in (1, 2):
+        pubs[f"s{i}"] = session.declare_publisher(KEYS.state(i), encoding=enc(wire.UavState), congestion_control=BLOCK)
+        pubs[f"p{i}"] = session.declare_publisher(KEYS.setpoint(i), encoding=enc(wire.Setpoint), congestion_control=BLOCK)
+    assert all(wait_matching(p) for p in pubs.values())
+    steps = int(duration_s * hz)
+    start = time.monotonic()
+    for k in range(steps + 1):
+        st = k / hz
+        now = time.time()
+        # States first: one session's puts arrive in order, so each target sample (the
+        # analysis aligns on them) finds the states of its own step.
+        for i in (1, 2):
+            x = 0.9 * st
+            pubs[f"s{i}"].put(wire.encode(wire.UavState(t=now, id=i, x=x, y=1.0 + 0.3 * (i - 1.5), vx=0.9, vy=0.0)))
+            pubs[f"p{i}"].put(wire.encode(wire.Setpoint(t=now, id=i, vx=0.9, vy=0.0, branch="tracking")))
+        pubs["obs"].put(wire.encode(wire.ObstacleState(t=now, st=st, name="rock", x=0.5, y=3.0, vx=0, vy=0, radius=0.2)))
+        pubs["target"].put(wire.encode(wire.Target(t=now, st=st, x=st, y=1.0, vx=1.0, vy=0.0)))
+        delay = start + (k + 1) / hz - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
+def test_recorded_run_summarizes_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "live.mcap"
+    with router() as ep, client(ep) as rs, client(ep) as ps:
+        rec = Recorder(rs, PREFIX, RunLogWriter(out, PREFIX, {"source": "record", "scenario": "synthetic"}, flush_s=0.2))
+        rec.start()
+        try:
+            _publish_synthetic_run(ps)
+            time.sleep(0.2)
+        finally:
+            rec.stop()
+    assert cli.main(["-q", "summary", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["agents"] == 2 and summary["samples"] == 21
+    assert summary["duration_s"] == pytest.approx(1.0)  # the world's scenario clock st
+    # At st = 1 the target is at (1, 1), the UAVs at (0.9, 0.85) and (0.9, 1.15).
+    assert summary["final_distance_m"] == pytest.approx([math.hypot(0.1, 0.15)] * 2, abs=1e-9)
+    assert summary["min_separation_m"] == pytest.approx(0.3)
+    # Closest: UAV 2 (y = 1.15) at st = 0.55, x = 0.495, beside the rock at (0.5, 3.0).
+    assert summary["min_clearance_m"] == pytest.approx(math.hypot(0.005, 1.85) - 0.2, abs=1e-9)
+    png = tmp_path / "live.png"
+    assert cli.main(["-q", "plot", str(out), "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_record_cli_rejects_bad_arguments(tmp_path: Path) -> None:
+    p = subprocess.run(cli_argv("record", "--prefix", "swarm/*", "--out", str(tmp_path / "x.mcap")),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--prefix" in p.stderr
+    p = subprocess.run(cli_argv("record", "--prefix", "a/b", "--flush-s", "0"), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--flush-s" in p.stderr
