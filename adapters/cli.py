@@ -54,7 +54,8 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import msgspec
 
-    from adapters.bridge import Bridge, vehicles_from_scenario
+    from adapters.bridge import Bridge
+    from adapters.roster import vehicles_from_scenario
     from guidance.contracts.scenario import load_scenario
 
     sc = load_scenario(args.scenario, count=args.count)

@@ -1,6 +1,6 @@
 """The bridge's Zenoh side: states and statuses out, setpoints and guidance liveliness in.
 
-Everything goes through ``guidance.wire`` (keys, payloads, encodings). Subscriber
+Everything goes through ``guidance.contracts.wire`` (keys, payloads, encodings). Subscriber
 callbacks only decode, validate and store the latest setpoint per UAV with its receipt
 time on this process's monotonic clock (a slow callback would stall the whole session's
 receive path); the bridge's loop reads them. Invalid payloads are dropped and counted by
@@ -40,8 +40,6 @@ class SetpointIn:
         self.vx, self.vy, self.rx, self.t, self.branch = vx, vy, rx, t, branch
 
 
-
-
 class ZenohIO:
     """One session's publishers and subscribers for the UAVs this bridge serves."""
 
@@ -78,12 +76,18 @@ class ZenohIO:
         ]
 
     # ------------------------------------------------------------------ in (Zenoh's threads)
-    def _on_setpoint(self, sample: zenoh.Sample) -> None:
-        rx = time.monotonic()
+    def _decode(self, sample: zenoh.Sample, kind: type):  # noqa: ANN202 - a wire payload or None
+        """The sample's payload as ``kind``, or None with the drop counted by reason."""
         try:
-            sp = wire.decode(sample.payload.to_bytes(), wire.Setpoint)
+            return wire.decode(sample.payload.to_bytes(), kind)
         except wire.WireError as exc:
             self.drops[exc.reason] += 1
+            return None
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        rx = time.monotonic()
+        sp = self._decode(sample, wire.Setpoint)
+        if sp is None:
             return
         if str(sp.id) != self.keys.last_chunk(str(sample.key_expr)):
             self.drops["key_id"] += 1
@@ -96,10 +100,8 @@ class ZenohIO:
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
         rx = time.monotonic()
-        try:
-            b = wire.decode(sample.payload.to_bytes(), wire.SetpointBatch)
-        except wire.WireError as exc:
-            self.drops[exc.reason] += 1
+        b = self._decode(sample, wire.SetpointBatch)
+        if b is None:
             return
         mine = []
         for i, uid in enumerate(b.ids):

@@ -76,6 +76,11 @@ class Telemetry:
     rejected: int = 0  # messages dropped (bad signature, other sysid)
     extra: dict = field(default_factory=dict)
 
+    @property
+    def external_mode(self) -> str:
+        """The name of the external-control mode: GUIDED on ArduPilot, OFFBOARD on PX4."""
+        return "GUIDED" if self.autopilot == "ardupilot" else "OFFBOARD"
+
 
 class Link:
     """What the bridge needs from a back end. Subclasses fill ``telem`` and implement the commands."""

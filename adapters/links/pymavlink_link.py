@@ -11,16 +11,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-import struct
 import time
 
 os.environ.setdefault("MAVLINK20", "1")  # signing and PX4 need MAVLink 2; set before pymavlink loads a dialect
 
 from pymavlink import mavutil  # noqa: E402
-from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 from adapters.links.base import Link, Pending  # noqa: E402
 from adapters.urls import LinkUrl  # noqa: E402
+from guidance.contracts.mavcodec import checksum, frame, msg_type, trim  # noqa: E402
 
 __all__ = ["PymavlinkLink", "TYPE_MASK_VELOCITY", "QUIET_STREAMS", "px4_custom_mode", "result_name"]
 
@@ -38,18 +37,16 @@ ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 NAN = math.nan
 
 # ---- fast paths for unsigned MAVLink 2 (the per-packet hot spots; pymavlink elsewhere)
-# Out: SET_POSITION_TARGET_LOCAL_NED packed here, the bytes pymavlink's encode + pack give
-# (tests/adapters/test_pymavlink_link.py compares them), in ~3 us instead of ~20.
-_SPT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
-_SPT_CRC_EXTRA = mavlink.MAVLink_set_position_target_local_ned_message.crc_extra
-_SPT_PAYLOAD = struct.Struct("<I11fHBBB")
-_HDR2 = struct.Struct("<BBBBBBBHB")
+# Out: SET_POSITION_TARGET_LOCAL_NED framed by guidance.contracts.mavcodec, zero-trimmed: the
+# bytes pymavlink's encode + pack give (tests/adapters/links/test_pymavlink_link.py compares
+# them), in ~3 us instead of ~20.
+_SPT = msg_type(mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
+_spt_pack = _SPT.layout.pack  # MsgType.pack without its call: 0.3 us of the ~3
 # In: datagrams are walked packet by packet; only the messages _handle acts on are decoded
-# (GLOBAL_POSITION_INT directly, the rare rest by pymavlink); the stand-in or PX4 sends
+# (GLOBAL_POSITION_INT by mavcodec, the rare rest by pymavlink); the stand-in or PX4 sends
 # about 3 times as many it ignores (LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS, ...).
-_GPI_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-_GPI_CRC_EXTRA = mavlink.MAVLink_global_position_int_message.crc_extra
-_GPI = struct.Struct("<IiiiihhhH")
+_GPI = msg_type(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+_GPI_ID = _GPI.id
 # What the bridge never reads and a vehicle streams at the telemetry rate (PX4's default
 # streams, the stand-in's): LOCAL_POSITION_NED and ATTITUDE. Switched off with
 # ``--quiet-streams`` only: another ground station on the same link may want them.
@@ -57,20 +54,6 @@ QUIET_STREAMS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_
 QUIET_TRIES = 5
 _WANTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
                      mavlink.MAVLINK_MSG_ID_PARAM_VALUE, mavlink.MAVLINK_MSG_ID_HOME_POSITION})
-try:  # what pymavlink uses when it is installed (it is a dependency here)
-    import fastcrc as _fastcrc
-
-    _mcrf4xx = _fastcrc.crc16.mcrf4xx
-except ImportError:  # pragma: no cover
-    _mcrf4xx = None
-
-
-def _crc(data: bytes, extra: int) -> int:
-    if _mcrf4xx is not None:
-        return _mcrf4xx(bytes((extra,)), _mcrf4xx(data, 0xFFFF))
-    c = x25crc(data)
-    c.accumulate(bytes((extra,)))
-    return c.crc
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -217,17 +200,14 @@ class PymavlinkLink(Link):
     def _gpi_packet(self, data: bytes, i: int, plen: int) -> None:
         """GLOBAL_POSITION_INT at data[i:], checked (CRC) and unpacked without a pymavlink object."""
         body_end = i + 10 + plen
-        if int.from_bytes(data[body_end:body_end + 2], "little") != _crc(data[i + 1:body_end], _GPI_CRC_EXTRA):
+        if int.from_bytes(data[body_end:body_end + 2], "little") != checksum(_GPI, data[i + 1:body_end]):
             self.telem.rejected += 1  # what pymavlink reports as BAD_DATA
             return
         src = data[i + 5]
         t = self.telem
         if t.sysid == 0 or src != t.sysid:
             return
-        payload = data[i + 10:body_end]
-        if plen < _GPI.size:
-            payload = payload + bytes(_GPI.size - plen)  # MAVLink 2 trims trailing zeros
-        self._position(*_GPI.unpack_from(payload))
+        self._position(*_GPI.unpack(data[i + 10:body_end]))  # zero-pads what MAVLink 2 trimmed
 
     def _position(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int, vx: int, vy: int, vz: int,
                   hdg: int = 0) -> None:
@@ -430,18 +410,14 @@ class PymavlinkLink(Link):
         self.setpoints_sent += 1
 
     def velocity_packet(self, boot_ms: int, vn: float, ve: float, vd: float) -> bytes:
-        """The unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED pymavlink would pack now (same seq, ids, bytes)."""
+        """The unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED pymavlink would pack now (same seq, ids, bytes).
+
+        boot_ms: ms since the link opened; vn, ve, vd: the vehicle's local NED velocity, m/s.
+        """
         mav = self.conn.mav
-        payload = _SPT_PAYLOAD.pack(boot_ms, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0, TYPE_MASK_VELOCITY,
-                                    self.telem.sysid, self._compid, FRAME_LOCAL_NED)
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:  # as pymavlink: MAVLink 2 trims trailing zeros
-            plen -= 1
-        if plen != len(payload):
-            payload = payload[:plen]
-        head = _HDR2.pack(0xFD, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
-        body = head[1:] + payload
-        return head[:1] + body + _crc(body, _SPT_CRC_EXTRA).to_bytes(2, "little")
+        payload = _spt_pack(boot_ms, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0, TYPE_MASK_VELOCITY,
+                            self.telem.sysid, self._compid, FRAME_LOCAL_NED)
+        return frame(_SPT, trim(payload), mav.seq, mav.srcSystem, mav.srcComponent)
 
     def _write(self, buf: bytes) -> None:
         """What ``MAVLink.send`` does after packing: write, then the sequence and the counters."""

@@ -1,20 +1,17 @@
-"""A small, fast MAVLink 2 framer and parser for the stand-in (and its benchmark client).
+"""The one fast MAVLink 2 framer and parser: the stand-in's packets and the bridge's fast path.
 
-Why not pymavlink's ``MAVLink`` object for every packet: the stand-in sends tens of
-thousands of packets a second for a thousand vehicles, and pymavlink builds a message
-object per packet (about 3.5 us to pack, 7 us to parse). Here a packet is one
+Why not pymavlink's ``MAVLink`` object for every packet: a packet here is one
 ``struct.pack`` of a precompiled layout plus a C CRC (``fastcrc``, the same one pymavlink
-uses when it is installed), about 1 us. The message layouts (field order, struct format,
-CRC extra) are taken from pymavlink's generated dialect, so they cannot drift from it, and
-tests check every packet we build against pymavlink's own parser.
-
-Framing, MAVLink 2::
+uses), about 1 us against pymavlink's 3.5 us to pack and 7 us to parse. Layouts and CRC
+extras come from pymavlink's generated dialect, so they cannot drift from it
+(tests/guidance/contracts/test_mavcodec.py checks both ways). Framing, MAVLink 2::
 
     STX 0xFD | len | incompat | compat | seq | sysid | compid | msgid (3, LE) | payload | crc (2)
     [signature: link_id (1) | timestamp (6, LE, 10 us since 2015-01-01) | sha256[:6]]
 
-MAVLink 1 (STX 0xFE, one-byte msgid) is parsed too, never sent. Payloads are sent
-untruncated (receivers accept both; the spec's zero-trimming is an optimisation).
+MAVLink 1 (STX 0xFE) is parsed, never sent. ``frame`` sends a payload as given (the
+stand-in: untruncated); ``trim`` is the zero-trimming pymavlink does (the bridge). See
+docs/sitl.md and docs/bridge.md.
 """
 
 from __future__ import annotations
@@ -29,13 +26,13 @@ from typing import Iterator
 import fastcrc
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-__all__ = ["MsgType", "msg_type", "Signer", "frame", "Packet", "parse", "verify_signature", "dialect", "signing_timestamp"]
+__all__ = ["MsgType", "msg_type", "Signer", "frame", "trim", "checksum", "crc16", "CRC_BYTES", "Packet", "parse",
+           "verify_signature", "dialect", "signing_timestamp"]
 
-_crc16 = fastcrc.crc16.mcrf4xx
-_HDR2 = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sysid compid msgid_lo16 msgid_hi8
+crc16 = fastcrc.crc16.mcrf4xx  # crc16(data[, start]): MAVLink's X.25 CRC; chain with the crc_extra byte
 _HDR2_TAIL = struct.Struct("<BBBBBBHB")  # the header after the start byte
 _CRC = struct.Struct("<H")
-_CRC_BYTES = tuple(_CRC.pack(c) for c in range(65536))  # a CRC as its two wire bytes, by value
+CRC_BYTES = tuple(_CRC.pack(c) for c in range(65536))  # a CRC as its two wire bytes, by value
 _SIGNING_EPOCH = 1420070400.0  # 2015-01-01T00:00:00Z
 MAVLINK_IFLAG_SIGNED = 0x01
 
@@ -106,6 +103,16 @@ def msg_type(msgid: int) -> MsgType | None:
     return mt
 
 
+def checksum(mt: MsgType, body: bytes) -> int:
+    """The CRC of a packet: ``body`` is the header after the start byte plus the payload."""
+    return crc16(mt.extra_byte, crc16(body))
+
+
+def trim(payload: bytes) -> bytes:
+    """MAVLink 2's zero-trimming of a payload (what pymavlink sends): trailing zeros dropped, one byte kept."""
+    return payload.rstrip(b"\0") or payload[:1]
+
+
 def signing_timestamp(now: float | None = None) -> int:
     """MAVLink signing time: units of 10 us since 2015-01-01 (wall clock)."""
     return int(((time.time() if now is None else now) - _SIGNING_EPOCH) * 1e5)
@@ -134,7 +141,7 @@ def frame(mt: MsgType, payload: bytes, seq: int, sysid: int, compid: int, signer
     msgid = mt.id
     body = _HDR2_TAIL.pack(len(payload), MAVLINK_IFLAG_SIGNED if signer else 0, 0, seq & 0xFF, sysid, compid,
                            msgid & 0xFFFF, msgid >> 16) + payload
-    packet = b"\xfd" + body + _CRC_BYTES[_crc16(mt.extra_byte, _crc16(body))]
+    packet = b"\xfd" + body + CRC_BYTES[crc16(mt.extra_byte, crc16(body))]  # checksum(), inlined: the hot path
     if signer is not None:
         packet += signer.signature(packet)
     return packet
@@ -164,43 +171,32 @@ def parse(data: bytes) -> Iterator[Packet]:
     i = 0
     while i < n:
         stx = data[i]
-        if stx == 0xFD:
+        if stx == 0xFD:  # MAVLink 2: 10 header bytes, seq at 4, a 3-byte msgid at 7
             if i + 12 > n:
                 return
-            plen = data[i + 1]
-            incompat = data[i + 2]
-            signed = bool(incompat & MAVLINK_IFLAG_SIGNED)
-            end = i + 10 + plen + 2 + (13 if signed else 0)
-            if end > n:
-                return
+            plen, signed, head, at, version = data[i + 1], bool(data[i + 2] & MAVLINK_IFLAG_SIGNED), 10, i + 4, 2
             msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-            mt = msg_type(msgid)
-            crc_end = i + 10 + plen
-            if mt is None or _crc16(mt.extra_byte, _crc16(data[i + 1:crc_end])) != (data[crc_end] | (data[crc_end + 1] << 8)):
-                i += 1
-                continue
-            yield Packet(msgid, data[i + 4], data[i + 5], data[i + 6], data[i + 10:crc_end], signed, data[i:end], 2)
-            i = end
-        elif stx == 0xFE:
+        elif stx == 0xFE:  # MAVLink 1: 6 header bytes, seq at 2, a 1-byte msgid at 5
             if i + 8 > n:
                 return
-            plen = data[i + 1]
-            end = i + 6 + plen + 2
-            if end > n:
-                return
+            plen, signed, head, at, version = data[i + 1], False, 6, i + 2, 1
             msgid = data[i + 5]
-            mt = msg_type(msgid)
-            crc_end = i + 6 + plen
-            if mt is None or _crc16(mt.extra_byte, _crc16(data[i + 1:crc_end])) != (data[crc_end] | (data[crc_end + 1] << 8)):
-                i += 1
-                continue
-            yield Packet(msgid, data[i + 2], data[i + 3], data[i + 4], data[i + 6:crc_end], False, data[i:end], 1)
-            i = end
         else:
             nxt = [p for p in (data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)) if p >= 0]
             if not nxt:
                 return
             i = min(nxt)
+            continue
+        crc_end = i + head + plen
+        end = crc_end + 2 + (13 if signed else 0)
+        if end > n:
+            return
+        mt = msg_type(msgid)
+        if mt is None or checksum(mt, data[i + 1:crc_end]) != (data[crc_end] | (data[crc_end + 1] << 8)):
+            i += 1
+            continue
+        yield Packet(msgid, data[at], data[at + 1], data[at + 2], data[i + head:crc_end], signed, data[i:end], version)
+        i = end
 
 
 def verify_signature(packet: Packet, key: bytes) -> tuple[bool, int, int]:
