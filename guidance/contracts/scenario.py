@@ -184,16 +184,19 @@ class Obstacle(_Section):
 
 
 # ----------------------------------------------------------------------------- the rest
-class Law(_Section):
-    """The law's gains; defaults are the paper's (see guidance.law.LawParams)."""
+_PAPER = LawParams()  # the one home of the law's defaults
 
-    xi1: Positive = 2.0
-    xi2: Positive = 1.0
-    rho0: Positive = 0.3
-    q_d: Positive = 0.5
-    r: Positive = 0.2
-    v_max: Positive = 2.0
-    rho_min: Positive = 1e-3
+
+class Law(_Section):
+    """The law's gains (units as in guidance.law.LawParams); the defaults are LawParams's."""
+
+    xi1: Positive = _PAPER.xi1
+    xi2: Positive = _PAPER.xi2
+    rho0: Positive = _PAPER.rho0
+    q_d: Positive = _PAPER.q_d
+    r: Positive = _PAPER.r
+    v_max: Positive = _PAPER.v_max
+    rho_min: Positive = _PAPER.rho_min
 
     def params(self) -> LawParams:
         return LawParams(**{f: getattr(self, f) for f in self.__struct_fields__})

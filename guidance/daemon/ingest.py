@@ -1,18 +1,8 @@
 """The daemon's inputs: the latest valid sample of every UAV, the target and each obstacle.
 
-Zenoh callbacks run on the session's receive thread, and a slow one stalls every key of
-the session (``zenoh-facts.md``). So a callback here does the least it can: it keeps the
-raw payload and its receipt time (receiver's clock) in a dict keyed by the Zenoh key,
-overwriting any sample of that key not yet read. The tick then calls :meth:`Inputs.drain`,
-which decodes each pending payload once through :func:`guidance.wire.decode` and stores
-the valid ones in column arrays the law can use directly.
-
-A payload that fails decoding, or whose key does not match its content (``state/7``
-carrying id 8, ``obstacle/a`` carrying name ``b``), is dropped, counted by reason and
-logged once per key; the previous valid sample of that key stays in force. A sample
-overwritten before the tick read it is counted as ``superseded``, not decoded: only the
-newest sample of a key can be used, and decoding the older ones would cost CPU for
-nothing. Staleness is judged on the receipt time, never on the sender's ``t``.
+Zenoh callbacks only keep the raw payload and its receipt time; the tick decodes each
+key's newest sample once (:meth:`Inputs.drain`), drops and counts malformed ones, and
+stores the valid ones in column arrays. The choices are in docs/daemon.md ("Inputs").
 """
 
 from __future__ import annotations

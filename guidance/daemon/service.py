@@ -26,15 +26,16 @@ from guidance import law
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import Scenario
+from guidance.daemon import freshness
 from guidance.daemon.ingest import Inputs
 from guidance.daemon.shards import ClaimConflict, ShardClaim, claim_key, format_uav_spec, overlap
+from guidance.daemon.transitions import Transitions
 
 __all__ = ["GuidanceDaemon", "TickResult"]
 
 log = logging.getLogger("guidance.daemon")
 
 HOLD = wire.HOLD
-_MAX_LINES = 10  # per-UAV log lines per tick before a summary line replaces them
 _NEW_PUBLISHERS_PER_TICK = 50  # declaring a publisher costs ~1 ms: spread them over ticks
 
 
@@ -151,10 +152,7 @@ class GuidanceDaemon:
         self._closed = False
 
         # what the last tick saw, to log transitions once
-        self._extrapolating: set[int] = set()
-        self._dropped_uavs: set[int] = set()
-        self._expired_obstacles: set[str] = set()
-        self._hold_reason = ""
+        self._transitions = Transitions(self.stale_s, self.obstacle_expiry_s, self.alive_uavs, self._liveliness_text)
         # The world's clock (latest WorldStatus and its receipt time), if a world publishes one.
         self._world: tuple[float, wire.WorldStatus] | None = None
         # counters
@@ -253,8 +251,10 @@ class GuidanceDaemon:
         """The claims of every other shard that answers within ``timeout_s``."""
         out = []
         # target ALL: the default (BEST_MATCHING) may ask only the nearest queryable, which for a shard
-        # of the same name is our own, and a conflict by name would go unseen.
+        # of the same name is our own, and a conflict by name would go unseen. Consolidation NONE: the
+        # default keeps one reply per key, and two shards of one name reply on the same key.
         replies = self.session.get(claim_key(self.keys, "*"), target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE,
                                    timeout=timeout_s or self.claim_timeout_s)
         for reply in replies:
             if reply.ok is None:
@@ -313,12 +313,9 @@ class GuidanceDaemon:
 
         # --- UAV states: fresh as received; stale dead-reckoned q + v*age; then dropped
         age = now - st.rx
-        fresh = age <= self.stale_s
-        extrap = ~fresh & (age <= 2.0 * self.stale_s)
-        usable = fresh | extrap
-        q = st.pos.copy()
-        q[extrap] += st.vel[extrap] * age[extrap, None]  # q(now) = q_rx + v_rx (now - t_rx)
-        self._log_state_transitions(st.ids, age, extrap, usable)
+        sel = freshness.select_states(st.pos, st.vel, age, self.stale_s)
+        fresh, extrap, usable, q = sel.fresh, sel.dead_reckoned, sel.usable, sel.positions
+        self._transitions.states(st.ids, age, extrap, usable)
 
         law_ids = st.ids[usable]
         q_law = q[usable]
@@ -337,12 +334,8 @@ class GuidanceDaemon:
 
         # --- target: fresh as received; stale or absent means hold
         tgt = self.inputs.target
-        reason = ""
-        if tgt is None:
-            reason = "no target received yet"
-        elif now - tgt.rx > self.target_stale_s:
-            reason = f"target stale: last sample {now - tgt.rx:.2f} s ago (> target_stale_s {self.target_stale_s:g} s)"
-        else:
+        reason = freshness.target_hold_reason(None if tgt is None else now - tgt.rx, self.target_stale_s)
+        if not reason:
             reason = self._world_hold(now)
         own_ids = law_ids[own]
         if own_ids.shape[0] < 2 or bool((own_ids[1:] > own_ids[:-1]).all()):
@@ -353,13 +346,13 @@ class GuidanceDaemon:
         own_age = age_law[own][order]
         k = ids_out.shape[0]
         if reason or k == 0:
-            self._log_hold(reason)
+            self._transitions.hold(reason)
             setpoints = np.zeros((k, 2))
             branch = np.full(k, HOLD if reason else law.TRACKING, dtype=np.int8)
             input_age = own_age
             target_row = None
         else:
-            self._log_hold("")
+            self._transitions.hold("")
             target_row = np.array([tgt.payload.x, tgt.payload.y, tgt.payload.vx, tgt.payload.vy])
             res = law.evaluate(q_law, target_row[0:2], target_row[2:4], obs_rows, self.params)
             setpoints = res.setpoints[own][order]
@@ -376,69 +369,22 @@ class GuidanceDaemon:
                           obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr)
 
     def _obstacles(self, now: float) -> tuple[np.ndarray, list[float], list[str], list[float], list[float]]:
-        rows, ages, names, stamps, dr = [], [], [], [], []
-        for name, latest in list(self.inputs.obstacles.items()):
-            a = now - latest.rx
-            if a > self.obstacle_expiry_s:
+        """The obstacle rows (M, 5) the law gets at ``now``, with their ages, names, stamps and dead-reckoning ages."""
+        latest = list(self.inputs.obstacles.items())
+        ages = np.array([now - o.rx for _, o in latest], dtype=np.float64)
+        rows = np.array([(o.payload.x, o.payload.y, o.payload.vx, o.payload.vy, o.payload.radius) for _, o in latest],
+                        dtype=np.float64).reshape(-1, 5)
+        sel = freshness.select_obstacles(rows, ages, self.obstacle_stale_s, self.obstacle_expiry_s)
+        names, stamps = [], []
+        for (name, o), kept, a in zip(latest, sel.kept.tolist(), ages.tolist()):
+            if not kept:
                 self.inputs.forget_obstacle(name)
-                self._expired_obstacles.add(name)
-                log.warning("obstacle %r: silent for %.2f s (> obstacle_expiry_s %g s): removed from the computation",
-                            name, a, self.obstacle_expiry_s)
+                self._transitions.obstacle_expired(name, a)
                 continue
-            if name in self._expired_obstacles:
-                self._expired_obstacles.discard(name)
-                log.info("obstacle %r: heard again", name)
-            o = latest.payload
-            x, y = o.x, o.y
-            if a > self.obstacle_stale_s:
-                x, y = x + o.vx * a, y + o.vy * a  # dead reckoning from its last velocity
-            rows.append((x, y, o.vx, o.vy, o.radius))
-            ages.append(a)
+            self._transitions.obstacle_heard(name)
             names.append(name)
-            stamps.append(o.t)
-            dr.append(a if a > self.obstacle_stale_s else 0.0)
-        return np.array(rows, dtype=np.float64).reshape(-1, 5), ages, names, stamps, dr
-
-    def _log_state_transitions(self, ids: np.ndarray, age: np.ndarray, extrap: np.ndarray, usable: np.ndarray) -> None:
-        extrap_now = set(ids[extrap].tolist())
-        dropped_now = set(ids[~usable].tolist())
-        if not (extrap_now or dropped_now or self._extrapolating or self._dropped_uavs):
-            return  # the usual tick: nothing stale now or before
-        by_id = dict(zip(ids.tolist(), age.tolist()))
-        # One line per UAV while few change at once; a summary line when many do (at 10,000
-        # UAVs a per-UAV line each would stall the tick).
-        newly = sorted(extrap_now - self._extrapolating - self._dropped_uavs)
-        if len(newly) > _MAX_LINES:
-            log.warning("%d UAVs (%s): state older than stale_s %g s: extrapolating from their last velocity",
-                        len(newly), format_uav_spec(newly)[:400], self.stale_s)
-        else:
-            for uav in newly:
-                log.warning("UAV %d: state %.2f s old (> stale_s %g s): extrapolating from its last velocity",
-                            uav, by_id[uav], self.stale_s)
-        lost = sorted(dropped_now - self._dropped_uavs)
-        if len(lost) > _MAX_LINES:
-            alive = sum(1 for u in lost if str(u) in self.alive_uavs)
-            log.error("%d UAVs (%s): no state for over 2 x stale_s: DROPPED from the computation, so their "
-                      "neighbours no longer avoid them; %d of them still have their link token", len(lost),
-                      format_uav_spec(lost)[:400], alive)
-        else:
-            for uav in lost:
-                log.error("UAV %d: no state for %.2f s (> 2 x stale_s): DROPPED from the computation, so its "
-                          "neighbours no longer avoid it; %s", uav, by_id[uav], self._liveliness_text(uav))
-        back = sorted((self._extrapolating | self._dropped_uavs) - extrap_now - dropped_now)
-        if len(back) > _MAX_LINES:
-            log.info("%d UAVs (%s): fresh state again", len(back), format_uav_spec(back)[:400])
-        else:
-            for uav in back:
-                log.info("UAV %d: fresh state again", uav)
-        self._extrapolating, self._dropped_uavs = extrap_now, dropped_now
-
-    def _log_hold(self, reason: str) -> None:
-        if reason and not self._hold_reason:
-            log.warning("holding every UAV at zero velocity: %s", reason)
-        elif not reason and self._hold_reason:
-            log.info("target fresh again: guidance resumed")
-        self._hold_reason = reason
+            stamps.append(o.payload.t)
+        return sel.rows, ages[sel.kept].tolist(), names, stamps, sel.dr_age_s.tolist()
 
     def publish_result(self, r: TickResult) -> None:
         """Put the tick's setpoints on the per-UAV keys and/or the shard's batch key."""
@@ -565,7 +511,7 @@ class GuidanceDaemon:
             "branches": dict(self.branch_counts),
             "setpoints_published": self.setpoints_published,
             "obstacles": len(inp.obstacles),
-            "hold_reason": self._hold_reason,
+            "hold_reason": self._transitions.hold_reason,
         }
 
     def publish_metrics(self, now: float | None = None) -> dict[str, object]:

@@ -1,46 +1,9 @@
-"""``swarm-guidance check LOG``: re-run the law offline on a run's recorded inputs.
+"""``swarm-guidance check LOG``: re-run the law offline on a run's recorded inputs and compare.
 
-``swarm-guidance check LOG [--scenario S] [--tol X] [--window S] [--by-receive-time] [--json]``
-
-Every recorded setpoint tick is recomputed from what the daemon had at that moment, and
-the recomputed setpoints are compared with the recorded ones. A tick is identified by
-the setpoint payload's ``t`` (the daemon's tick time; for ``simulate`` logs the scenario
-time, equal to the log time).
-
-**Exact, from the daemon's own record.** A daemon puts a :class:`wire.TickInputs` per
-tick on ``{prefix}/inputs/{shard}``: the UAVs in the law (in its row order), the stamp
-(the sample's own ``t``) of each state, target and obstacle sample it used, and the ages
-it dead-reckoned with. When the log has that record for a tick, the tick's inputs are
-those very samples, found in the log by key and stamp, dead-reckoned with the recorded
-ages, in the recorded order: the recomputation is the daemon's arithmetic on the daemon's
-inputs, so a correct run agrees to the last bit (counted in ``exact_ticks``). Only the
-law's gains come from the scenario then; the selection and the timeouts are the daemon's.
-A tick whose record names a sample the log lacks (the recorder missed it) falls back to
-the reconstruction below (``inputs_not_in_log``).
-
-**Reconstructed, from receive times** (logs without records: ``simulate``, a daemon run
-with ``--no-inputs``, older logs; or ``--by-receive-time``). Its inputs are, as in the
-daemon (``guidance/daemon.py``):
-
-- every UAV's latest state received at or before the tick (log time <= t); a state older
-  than ``stale_s`` is dead-reckoned, q + v age, and one older than 2 ``stale_s`` dropped;
-- the latest target; none, or one older than ``target_stale_s``, means every setpoint
-  is "hold" at zero velocity;
-- every obstacle's latest sample; older than ``obstacle_stale_s`` it is dead-reckoned,
-  older than ``obstacle_expiry_s`` it is left out;
-
-with the law's gains and these timeouts from the scenario (``--scenario``, else the one
-embedded in the log). Ages are measured on the recorder's receive times, which differ
-from the daemon's (by a few ms on one busy host; by the clock offset across hosts). So a
-sample received within
-``--window`` (default 5 ms) of a tick may have reached the daemon on the other side of
-it: a setpoint that disagrees is recomputed with the inputs as of t - window and
-t + window too, and agrees if one of them reproduces it (counted as ``resolved_by_window``).
-``simulate`` logs stamp inputs and setpoints with the same time, so there the first
-choice is exact and the window never matters.
-
-Reported: setpoints compared, differences (|recomputed - recorded| > tol, or a different
-branch), the largest difference, and the first time one occurred.
+Each recorded setpoint tick is recomputed either exactly, from the daemon's
+:class:`wire.TickInputs` record of the samples it used, or by rebuilding its inputs from
+receive times with the daemon's own rule (:mod:`guidance.daemon.freshness`). How, and what
+is reported: docs/run-log.md ("swarm-guidance check").
 """
 
 from __future__ import annotations
@@ -52,6 +15,7 @@ import logging
 import math
 import sys
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -60,6 +24,7 @@ from guidance import law
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import Guidance, Scenario, ScenarioError, load_scenario
+from guidance.daemon import freshness
 from guidance.logs.runlog import RunLog, RunLogError, read_run_log
 
 __all__ = ["CheckReport", "check_run", "load_check_scenario", "register", "cmd_check"]
@@ -292,60 +257,56 @@ def _collect(runlog: RunLog) -> _Collected:
 _Inputs = tuple[list[int], np.ndarray, "tuple[float, ...] | None", np.ndarray]
 
 
+def _latest(streams: dict[Any, _Stream], names: list[Any], when: float,
+            width: int) -> tuple[list[Any], np.ndarray, np.ndarray]:
+    """The names with a sample at or before ``when``, their log times (K,) and rows (K, width)."""
+    got = [(name, streams[name].at(when)) for name in names]
+    got = [(name, s) for name, s in got if s is not None]
+    rx = np.array([s[0] for _, s in got], dtype=np.float64)
+    rows = np.array([s[1] for _, s in got], dtype=np.float64).reshape(-1, width)
+    return [name for name, _ in got], rx, rows
+
+
 def _inputs_at(when: float, c: _Collected, g: Guidance) -> _Inputs:
-    """What the daemon would have used at ``when``: ids, positions (L, 2), target row or None, obstacles (M, 5)."""
-    states, order, target, obstacles = c.states, c.order, c.target, c.obstacles
-    ids, q = [], []
-    for uid in order:
-        got = states[uid].at(when)
-        if got is None:
-            continue
-        rx, (x, y, vx, vy) = got
-        age = when - rx
-        if age <= g.stale_s:
-            ids.append(uid)
-            q.append((x, y))
-        elif age <= 2.0 * g.stale_s:
-            ids.append(uid)
-            q.append((x + vx * age, y + vy * age))  # dead reckoning, as the daemon does
-    tg = target.at(when)
-    target_row = None if tg is None or when - tg[0] > g.target_stale_s else tg[1]
-    rows = []
-    for name in sorted(obstacles):
-        got = obstacles[name].at(when)
-        if got is None:
-            continue
-        rx, (x, y, vx, vy, r) = got
-        age = when - rx
-        if age > g.obstacle_expiry_s:
-            continue
-        if age > g.obstacle_stale_s:
-            x, y = x + vx * age, y + vy * age
-        rows.append((x, y, vx, vy, r))
-    return ids, np.asarray(q, dtype=np.float64).reshape(-1, 2), target_row, np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+    """What the daemon would have used at ``when``: ids, positions (L, 2), target row or None, obstacles (M, 5).
+
+    The daemon's own rule (:mod:`guidance.daemon.freshness`) applied to the log's receive times.
+    """
+    uids, rx, st = _latest(c.states, c.order, when, 4)
+    sel = freshness.select_states(st[:, 0:2], st[:, 2:4], when - rx, g.stale_s)
+    usable = sel.usable
+    ids = np.asarray(uids, dtype=np.int64)[usable].tolist()
+    tg = c.target.at(when)
+    hold = freshness.target_hold_reason(None if tg is None else when - tg[0], g.target_stale_s)
+    target_row = None if hold else tg[1]  # type: ignore[index]
+    _, rx, obs = _latest(c.obstacles, sorted(c.obstacles), when, 5)
+    obs_sel = freshness.select_obstacles(obs, when - rx, g.obstacle_stale_s, g.obstacle_expiry_s)
+    return ids, sel.positions[usable], target_row, obs_sel.rows
 
 
 def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tuple[_Inputs | None, str, int]:
     """The samples a :class:`wire.TickInputs` names, as the daemon gave them to the law.
 
     Returns (inputs, '', ambiguous) or (None, what is missing, ambiguous). Positions are
-    dead-reckoned exactly as the daemon did: x + vx * age with the recorded age.
+    dead-reckoned exactly as the daemon did (:func:`freshness.dead_reckon`) with the recorded ages.
     """
     ids = rec.ids()
     ambiguous = 0
-    q = np.empty((len(ids), 2))
+    st = np.empty((len(ids), 4))
     ex = dict(zip(rec.extrapolated, rec.extrapolated_age_s))
+    age = np.zeros(len(ids))
+    moved = np.zeros(len(ids), dtype=bool)
     get = c.state_by_stamp.get
     for k, (uid, stamp) in enumerate(zip(ids, rec.stamps())):
         row, amb = get(uid, stamp, before)
         if row is None:
             return None, f"state of UAV {uid} stamped {stamp!r}", ambiguous
         ambiguous += amb
-        x, y, vx, vy = row
-        age = ex.get(uid)
-        if age is not None:
-            x, y = x + vx * age, y + vy * age
-        q[k] = (x, y)
+        st[k] = row
+        a = ex.get(uid)
+        if a is not None:
+            age[k], moved[k] = a, True
+    q = freshness.dead_reckon(st[:, 0:2], st[:, 2:4], age, moved)
     target_row = None
     if rec.target_t is not None:
         target_row, amb = c.target_by_stamp.get("", rec.target_t, before)
@@ -353,16 +314,16 @@ def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tupl
         if target_row is None:
             return None, f"target sample stamped {rec.target_t!r}", ambiguous
     rows = []
-    for name, stamp, age in zip(rec.obstacles, rec.obstacle_t, rec.obstacle_age_s):
+    for name, stamp in zip(rec.obstacles, rec.obstacle_t):
         row, amb = c.obstacle_by_stamp.get(name, stamp, before)
         ambiguous += amb
         if row is None:
             return None, f"obstacle {name!r} stamped {stamp!r}", ambiguous
-        x, y, vx, vy, r = row
-        if age > 0:
-            x, y = x + vx * age, y + vy * age
-        rows.append((x, y, vx, vy, r))
-    return (ids, q, target_row, np.asarray(rows, dtype=np.float64).reshape(-1, 5)), "", ambiguous
+        rows.append(row)
+    obs = np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+    obs_age = np.asarray(rec.obstacle_age_s, dtype=np.float64)
+    obs[:, 0:2] = freshness.dead_reckon(obs[:, 0:2], obs[:, 2:4], obs_age, obs_age > 0)
+    return (ids, q, target_row, obs), "", ambiguous
 
 
 def _evaluate(inputs: _Inputs, params: law.LawParams) -> tuple[dict[int, tuple[float, float, int]], bool]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from bench.reference_law import reference_setpoints
+from guidance.contracts.scenario import Law
 from guidance.law import REPELLING, TRACKING, LawParams, evaluate, setpoints
 
 P = LawParams()
@@ -22,6 +24,12 @@ def test_defaults_are_the_papers_values() -> None:
     p = LawParams()
     assert (p.xi1, p.xi2, p.rho0, p.q_d, p.r, p.v_max) == (2.0, 1.0, 0.3, 0.5, 0.2, 2.0)
     assert 0 < p.rho_min < p.r
+
+
+def test_a_scenario_without_a_law_section_gets_law_params_defaults() -> None:
+    """LawParams is the one home of the defaults: the scenario's [law] section takes every field from it."""
+    assert Law.__struct_fields__ == tuple(f.name for f in dataclasses.fields(LawParams))
+    assert Law().params() == LawParams()
 
 
 @pytest.mark.parametrize("field", ["xi1", "xi2", "rho0", "q_d", "r", "v_max", "rho_min"])

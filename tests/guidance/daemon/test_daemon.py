@@ -121,6 +121,24 @@ class World:
         self.s.put(self.k.obstacle(name), wire.encode(wire.ObstacleState(t=time.time(), name=name, x=x, y=y, vx=vx, vy=vy, radius=radius)))
 
 
+def wait_subscribed(net: zenoh.Session, *daemons: GuidanceDaemon) -> None:
+    """Wait (bounded) until inputs put on ``net`` reach every daemon: a put races a declaration in flight.
+
+    A daemon declares its liveliness token after its subscribers, on the same link: once the
+    router answers with the token it has the subscribers; then ``net`` must see them too.
+    """
+    for d in daemons:
+        token = d.keys.alive_guidance(d.shard)
+        wait_until(lambda: any(r.ok is not None for r in net.liveliness().get(token, timeout=1.0)),
+                   what=f"the router to know {token}")
+        for key in (d.keys.state("0"), d.keys.state_batch("x"), d.keys.target, d.keys.obstacle("x"), d.keys.world):
+            p = net.declare_publisher(key)
+            try:
+                wait_until(lambda: p.matching_status.matching, what=f"a subscriber on {key}")
+            finally:
+                p.undeclare()
+
+
 def received(d: GuidanceDaemon) -> int:
     return sum(d.inputs.counters()["received"].values())
 
@@ -152,6 +170,7 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
     world, out = World(net, keys), Collector(net, keys)
     clock = SettableClock()
     with GuidanceDaemon(sc, sessions(), clock=clock, publish="both", claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         ids = list(range(1, 41))
         pos, vel = swarm(40)
         obstacles = np.array([[0.4, 0.1, -1.1, 0.0, 0.2], [-0.6, 0.9, 0.0, 0.3, 0.35]])
@@ -185,6 +204,7 @@ def test_shard_uses_neighbours_outside_it_and_batched_states(sessions):
     out = Collector(net, keys)
     clock = SettableClock()
     with GuidanceDaemon(sc, sessions(), uav_ids=[1, 2], clock=clock, claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         # UAV 3 (not in the shard) is 0.1 m from UAV 2: it must push UAV 2 away.
         pos = np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.1]])
         net.put(keys.state_batch("bridge-a"), wire.encode(wire.StateBatch(
@@ -212,6 +232,7 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
     clock = SettableClock(1000.0)
     token = net.liveliness().declare_token(keys.alive_uav(1))  # UAV 1's link is up...
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         wait_until(lambda: "1" in d.alive_uavs, what="UAV 1's liveliness token")
         pos = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]])
         vel = np.array([[1.0, 0.5], [0.0, 0.0], [0.0, 0.0]])
@@ -260,6 +281,7 @@ def test_stale_target_means_hold_with_a_reason(sessions):
     world, out = World(net, keys), Collector(net, keys)
     clock = SettableClock(1000.0)
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         pos, vel = swarm(5, seed=3)
         world.states([1, 2, 3, 4, 5], pos, vel)
         wait_until(lambda: received(d) == 5, what="states")
@@ -288,6 +310,7 @@ def test_stale_obstacle_is_extrapolated_then_removed(sessions):
     world = World(net, keys)
     clock = SettableClock(1000.0)
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         pos = np.array([[0.0, 0.0], [1.0, 0.0]])
         world.states([1, 2], pos, np.zeros((2, 2)))
         world.target(3.0, 0.0, 0.0, 0.0)
@@ -322,6 +345,7 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
         world.obstacle("o", 0.0, 0.0, 0.5, 0.0, 0.3)
 
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as one:
+        wait_subscribed(net, one)
         publish_inputs()
         wait_until(lambda: received(one) == 62, what="inputs at the single daemon")
         r = one.tick_once()
@@ -331,6 +355,7 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
     a = GuidanceDaemon(sc, sessions(), uav_ids=range(1, 31), clock=clock, claim_timeout_s=0.2)
     b = GuidanceDaemon(sc, sessions(), uav_ids=range(31, 61), shard="upper", clock=clock, claim_timeout_s=0.2)
     with a, b:
+        wait_subscribed(net, a, b)
         publish_inputs()  # again, for the newcomers: the network keeps no history
         wait_until(lambda: received(a) == 62 and received(b) == 62, what="inputs at both shards")
         ra, rb = a.tick_once(t=5.0), b.tick_once(t=5.0)
@@ -403,6 +428,7 @@ def test_an_overrunning_tick_is_counted_and_slots_skipped(sessions):
     n = 5000
     pos, vel = swarm(n, seed=1, box=200.0)
     with GuidanceDaemon(sc, sessions(), rate_hz=500.0, publish="batch", claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         net.put(keys.state_batch("all"), wire.encode(wire.StateBatch(
             t=time.time(), ids=list(range(n)), x=pos[:, 0].tolist(), y=pos[:, 1].tolist(), z=[0.0] * n,
             vx=vel[:, 0].tolist(), vy=vel[:, 1].tolist(), vz=[0.0] * n)))
@@ -446,6 +472,7 @@ def test_tick_inputs_name_the_samples_each_tick_used(sessions):
                                                                      radius=0.2)))
 
     with GuidanceDaemon(sc, sessions(), uav_ids=[1, 2, 10], clock=clock, claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         put_state(1, 4000.1, 0.0)
         put_state(2, 4000.2, 2.0)
         wait_until(lambda: received(d) == 2, what="per-UAV states")
@@ -496,6 +523,7 @@ def test_tick_inputs_can_be_turned_off(sessions):
     for publish_inputs in (False, True):
         with GuidanceDaemon(sc, sessions(), clock=SettableClock(), publish_inputs=publish_inputs,
                             claim_timeout_s=0.2) as d:
+            wait_subscribed(net, d)
             World(net, keys).states([1], [[0.0, 0.0]], [[0.0, 0.0]])
             wait_until(lambda: received(d) >= 1, what="a state")
             r = d.tick_once()
@@ -521,6 +549,7 @@ def test_world_clock_held_or_over_means_hold(sessions):
         net.put(keys.world, wire.encode(wire.WorldStatus(t=time.time(), st=st, running=running, duration_s=8.0)))
 
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
         ids = [1, 2, 3]
         pos, vel = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]]), np.zeros((3, 2))
         world.states(ids, pos, vel)

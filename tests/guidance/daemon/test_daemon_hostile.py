@@ -107,6 +107,10 @@ def net():
             n.put(n.keys.state(i), msgspec.json.encode(valid_state(i)))
         n.put(n.keys.target, msgspec.json.encode({"v": 1, "t": time.time(), **TARGET}))
         n.put(n.keys.obstacle("rock"), msgspec.json.encode({"v": 1, "t": time.time(), **OBSTACLE}))
+        # Only a tick after every valid input was stored can give the law's setpoints for all of them.
+        deadline = time.monotonic() + 10
+        while n.daemon.inputs.counters()["decoded"] < len(IDS) + 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert_setpoints_correct(n, since=time.time())
         yield n
     finally:
@@ -219,7 +223,6 @@ def test_hostile_payloads_are_dropped_and_setpoints_stay_correct(net, payloads):
         assume(invalid_for(kind, chunk, raw))
     before_counted, before_ticks = net.counted(), net.daemon.ticks
     before_dropped = sum(net.daemon.inputs.counters()["dropped"].values())
-    sent = time.time()
     for kind, chunk, raw in payloads:
         net.put(net.key(kind, chunk), raw)
     deadline = time.monotonic() + 5
@@ -228,7 +231,13 @@ def test_hostile_payloads_are_dropped_and_setpoints_stay_correct(net, payloads):
     # Every hostile sample is accounted for: decoded and dropped, or superseded on its key.
     assert net.counted() - before_counted == len(payloads)
     assert sum(net.daemon.inputs.counters()["dropped"].values()) > before_dropped
-    assert_setpoints_correct(net, since=sent)
+    # The burst is drained (the last sample on each key is dropped inside a tick). The rule: the
+    # daemon goes on ticking, and a tick that starts after the burst still gives the law's setpoints.
+    drained = time.time()
+    assert_setpoints_correct(net, since=drained)
+    deadline = time.monotonic() + 5
+    while net.daemon.ticks <= before_ticks and time.monotonic() < deadline:
+        time.sleep(0.005)  # the tick that drained the burst counts itself after it publishes
     assert net.daemon.ticks > before_ticks and net.thread.is_alive()
 
 

@@ -1,7 +1,7 @@
 """``swarm-guidance daemon`` as a real process: setpoints, clean stop on signals, refusal.
 
 A router runs in this process on a free port; each daemon is a child process connecting to
-it as a client, started and stopped by PID through guidance.daemon_process.
+it as a client, started and stopped by PID through guidance.runtime.processes.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import load_scenario
 from guidance.daemon.command import EXIT_CLAIM_CONFLICT
-from guidance.runtime.processes import DaemonProcess
+from guidance.runtime.processes import ChildProcess, start_daemon
 from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
 
 SCENARIO = "paper-4.2a"
@@ -29,7 +29,7 @@ def net():
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(router_config([ep]))
     client = zenoh.open(build_config("client", [ep], []))
-    children: list[DaemonProcess] = []
+    children: list[ChildProcess] = []
     try:
         yield ep, client, children
     finally:
@@ -83,7 +83,7 @@ def test_daemon_process_guides_then_stops_cleanly_on_a_signal(net, sig):
     lsub = client.liveliness().declare_subscriber(KEYS.alive_guidance("*"), lambda s: tokens.append(
         (str(s.key_expr), s.kind)), history=True)
     with Feeder(client):
-        d = DaemonProcess.start(SCENARIO, connect=ep, extra=["--metrics-period", "0.5"])
+        d = start_daemon(SCENARIO, connect=ep, extra=["--metrics-period", "0.5"])
         children.append(d)
         wait_until(lambda: {1, 2, 3} <= set(setpoints) and all(sp.branch == "tracking" for sp in setpoints.values()),
                    20, "tracking setpoints from the daemon process")
@@ -102,14 +102,14 @@ def test_daemon_process_guides_then_stops_cleanly_on_a_signal(net, sig):
 
 def test_a_second_daemon_claiming_the_same_uavs_refuses(net):
     ep, client, children = net
-    first = DaemonProcess.start(SCENARIO, connect=ep, extra=["--uavs", "1-2"])
+    first = start_daemon(SCENARIO, connect=ep, extra=["--uavs", "1-2"])
     children.append(first)
     assert first.wait_for_log("started", 20), first.log_text()
-    late = DaemonProcess.start(SCENARIO, connect=ep, extra=["--uavs", "2-3"])
+    late = start_daemon(SCENARIO, connect=ep, extra=["--uavs", "2-3"])
     children.append(late)
     assert late.wait(timeout_s=20) == EXIT_CLAIM_CONFLICT, late.log_text()
     assert "refused" in late.log_text() and "shard '1-2'" in late.log_text() and "on UAVs 2" in late.log_text()
-    other = DaemonProcess.start(SCENARIO, connect=ep, extra=["--uavs", "3", "--shard", "three"])
+    other = start_daemon(SCENARIO, connect=ep, extra=["--uavs", "3", "--shard", "three"])
     children.append(other)
     assert other.wait_for_log("started", 20), other.log_text()
     time.sleep(0.5)
@@ -119,7 +119,7 @@ def test_a_second_daemon_claiming_the_same_uavs_refuses(net):
 
 def test_bad_arguments_exit_non_zero_with_a_message(net):
     ep, _, children = net
-    d = DaemonProcess.start(SCENARIO, connect=ep, extra=["--uavs", "5-1"])
+    d = start_daemon(SCENARIO, connect=ep, extra=["--uavs", "5-1"])
     children.append(d)
     assert d.wait(timeout_s=20) == 2
     assert "--uavs" in d.log_text()

@@ -22,12 +22,37 @@ from guidance.logs.check import check_run, load_check_scenario
 from guidance.logs.record import Recorder
 from guidance.logs.runlog import RunLogWriter, read_run_log
 from guidance.offline.simulate import simulate, write_run_log
-from tests.support.router import cli_argv, client, router, wait_matching
+from guidance.runtime.processes import cli_argv
+from tests.support.router import client, router, wait_matching
+from tests.support.wait import wait_until
 
 
 def _short(name: str, duration: float):  # noqa: ANN202
     sc = load_scenario(name)
     return msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=duration, dt_s=0.005))
+
+
+class _WatchedLog(RunLogWriter):
+    """A run log that notes the setpoints and tick records it is given, to wait for a daemon's last tick."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self.setpoints = 0
+        self.last_record_t: float | None = None
+
+    def write(self, key: str, payload: bytes, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().write(key, payload, *args, **kwargs)
+        if "/setpoint/" in key:
+            self.setpoints += 1
+        elif "/inputs/" in key:
+            self.last_record_t = wire.decode(payload, wire.TickInputs).t
+
+
+def _all_recorded(log: _WatchedLog, daemon: GuidanceDaemon, timeout_s: float = 10.0) -> bool:
+    """Wait (bounded) until the log holds every setpoint the stopped daemon published and its last tick's record."""
+    last = daemon.last_result
+    return wait_until(lambda: log.setpoints >= daemon.setpoints_published
+                      and (last is None or last.ids.size == 0 or log.last_record_t == last.t), timeout_s, 0.01)
 
 
 @pytest.fixture(scope="module")
@@ -135,10 +160,9 @@ def test_live_daemon_run_recorded_then_checked(tmp_path: Path) -> None:
     block = zenoh.CongestionControl.BLOCK
     stop = threading.Event()
     with router() as ep, client(ep) as rec_s, client(ep) as d_s, client(ep) as w_s:
-        rec = Recorder(rec_s, sc.prefix, RunLogWriter(out, sc.prefix, {"source": "record", "scenario": sc.name,
-                                                                         "scenario_path": sc.path,
-                                                                         "scenario_toml": Path(sc.path).read_text()},
-                                                      flush_s=0.5))
+        writer = _WatchedLog(out, sc.prefix, {"source": "record", "scenario": sc.name, "scenario_path": sc.path,
+                                              "scenario_toml": Path(sc.path).read_text()}, flush_s=0.5)
+        rec = Recorder(rec_s, sc.prefix, writer)
         rec.start()
         daemon = GuidanceDaemon(sc, d_s, claim_timeout_s=0.2, metrics_period_s=10.0)
         daemon.start()
@@ -172,8 +196,9 @@ def test_live_daemon_run_recorded_then_checked(tmp_path: Path) -> None:
             stop.set()
             dthread.join(timeout=10)
             daemon.close()
-            time.sleep(0.2)
+            recorded = _all_recorded(writer, daemon)
             rec.stop()
+    assert recorded, "the recorder missed setpoints or the last tick's record"
     rl = read_run_log(out)
     report = check_run(rl, load_check_scenario(rl, None))
     assert report.ticks >= 30, report.lines()
@@ -204,10 +229,9 @@ def _fly_live(out: Path, seconds: float = 2.4) -> None:
     block = zenoh.CongestionControl.BLOCK
     stop = threading.Event()
     with router() as ep, client(ep) as rec_s, client(ep) as d_s, client(ep) as w_s:
-        rec = Recorder(rec_s, sc.prefix, RunLogWriter(out, sc.prefix, {"source": "record", "scenario": sc.name,
-                                                                         "scenario_path": sc.path,
-                                                                         "scenario_toml": Path(sc.path).read_text()},
-                                                      flush_s=0.5), clock=lambda: time.time() + SKEW_S)
+        writer = _WatchedLog(out, sc.prefix, {"source": "record", "scenario": sc.name, "scenario_path": sc.path,
+                                              "scenario_toml": Path(sc.path).read_text()}, flush_s=0.5)
+        rec = Recorder(rec_s, sc.prefix, writer, clock=lambda: time.time() + SKEW_S)
         rec.start()
         daemon = GuidanceDaemon(sc, d_s, claim_timeout_s=0.2, metrics_period_s=10.0)
         daemon.start()
@@ -250,8 +274,9 @@ def _fly_live(out: Path, seconds: float = 2.4) -> None:
             stop.set()
             dthread.join(timeout=10)
             daemon.close()
-            time.sleep(0.3)
+            recorded = _all_recorded(writer, daemon)
             rec.stop()
+    assert recorded, "the recorder missed setpoints or the last tick's record"
 
 
 @pytest.fixture(scope="module")
