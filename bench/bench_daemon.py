@@ -1,6 +1,6 @@
 """Benchmark: the guidance daemon's ingest and tick at N UAVs with 20 Hz states.
 
-    /tmp/venv/bin/python bench/bench_daemon.py --n 1000 10000 --modes keys batch --seconds 10
+    python -m bench.bench_daemon --n 1000 10000 --modes keys batch --seconds 10   (from the repository root)
 
 For each (N, mode) this process opens a Zenoh router on a free loopback port and a client
 session that publishes N UAV states at ``--state-hz`` (drift-free), either one key per UAV
@@ -36,14 +36,12 @@ import msgspec
 import numpy as np
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.proc import cpu_seconds  # noqa: E402
-from guidance.contracts import wire  # noqa: E402
+from bench.proc import cpu_seconds
+from guidance.contracts import wire
 from guidance.contracts.keys import Keys
-from guidance.contracts.scenario import load_scenario  # noqa: E402
-from guidance.runtime.processes import DaemonProcess  # noqa: E402
-from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config  # noqa: E402
+from guidance.contracts.scenario import load_scenario
+from guidance.runtime.processes import start_daemon
+from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
 
 SCENARIO = "paper-4.2a"
 
@@ -117,7 +115,7 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
     if mode == "batch":
         extra.append("--batch")
     extra += daemon_args or []
-    daemon = DaemonProcess.start(SCENARIO, connect=ep, extra=extra)
+    daemon = start_daemon(SCENARIO, connect=ep, extra=extra)
     pub_thread = threading.Thread(target=publish, daemon=True)
     try:
         if not daemon.wait_for_log("started", 30):

@@ -5,11 +5,11 @@ agent has about 1.3 neighbours on average), with three obstacles in the field. F
 both are timed in this one process on the same state:
 
 * the fast law: best of several repeats of a whole-swarm evaluation;
-* the reference (tests/guidance/reference_law.py, the paper transcribed per agent): its
+* the reference (bench/reference_law.py, the paper transcribed per agent): its
   rows are independent, so at large N it is timed on a random sample of agents' rows and
   scaled by N / sample, which measures the same per-row cost (each row still scans all N).
 
-Usage: python bench/bench_law.py [--sizes 10,100,1000,10000] [--markdown]
+Usage: python -m bench.bench_law [--sizes 10,100,1000,10000]   (from the repository root)
 """
 
 from __future__ import annotations
@@ -18,14 +18,11 @@ import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.reference_law import reference_setpoints  # noqa: E402
-from guidance.law import LawParams, setpoints  # noqa: E402
+from bench.reference_law import reference_setpoints
+from guidance.law import LawParams, setpoints
 
 DENSITY = 10.0  # agents per m^2
 

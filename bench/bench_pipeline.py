@@ -1,9 +1,10 @@
 """Benchmark: pipeline latency from the daemon's tick to SET_POSITION_TARGET_LOCAL_NED at the vehicle.
 
-    /tmp/venv/bin/python bench/bench_pipeline.py --n 10 100 --seconds 5 --publish keys batch
-    /tmp/venv/bin/python bench/bench_pipeline.py --n 1000 --seconds 5 --publish batch --bridges 2 [--quiet-streams]
+    python -m bench.bench_pipeline --n 10 100 --seconds 5 --publish keys batch   (from the repository root)
+    python -m bench.bench_pipeline --n 1000 --seconds 5 --publish batch --bridges 2 [--quiet-streams]
 
-For each N, real processes on loopback, each started and stopped by its own PID:
+For each N, real processes on loopback, each started and stopped by its own PID
+(``guidance.runtime.processes``):
 
 * a Zenoh router (``python -m guidance router``) on a free port;
 * the stand-in (``python -m guidance sitl``) with N PX4-flavoured vehicles on free UDP ports,
@@ -15,7 +16,7 @@ For each N, real processes on loopback, each started and stopped by its own PID:
   ``--bridges K`` K processes, each given a contiguous slice of the vehicles
   (``--only-listed --vehicle ID=udpin:HOST:PORT ...``); ``--quiet-streams`` passes the
   bridge's flag of that name (the stand-in then stops LOCAL_POSITION_NED and ATTITUDE);
-* the daemon: this file run as ``--daemon-child``, which is ``guidance.daemon.service.GuidanceDaemon``
+* the daemon: this module run as ``--daemon-child``, which is ``guidance.daemon.service.GuidanceDaemon``
   on its own client session, ticking at the scenario's 20 Hz exactly as
   ``swarm-guidance daemon`` does, publishing per-UAV ``setpoint/{id}`` keys or, with
   ``--publish batch``, one SetpointBatch per tick on ``setpoints/{shard}``, plus a record of every tick (its wall time ``t``, which
@@ -33,7 +34,7 @@ the bench waits ``--settle`` s, then measures for ``--seconds`` s: CPU of every 
 * **Latency**: each arrival in the tlog (stamp, target system, vx, vy as float32) is
   matched to the tick that produced it: among that vehicle's ticks just before the arrival
   (the last 10), the one whose setpoint, rotated from the swarm plane to the vehicle's home
-  plane as the bridge does (``adapters.geo.NedRotation``) and rounded to float32, equals
+  plane as the bridge does (``guidance.contracts.frames.NedRotation``) and rounded to float32, equals
   the arrival's vx, vy (within 1e-6 m/s: exact up to the float32 rounding). Past 255
   vehicles system ids repeat, so every vehicle with that system id is a candidate; an
   arrival that two vehicles match is ambiguous and left out (counted). When consecutive
@@ -59,7 +60,6 @@ import os
 import shutil
 import signal
 import struct
-import subprocess
 import sys
 import tempfile
 import threading
@@ -68,10 +68,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.proc import cpu_seconds  # noqa: E402
-from guidance.runtime.signals import stop_child  # noqa: E402
+from bench.proc import cpu_seconds
+from guidance.runtime.processes import ChildProcess, cli_argv
+from sitl.cli import READY_PREFIX
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -123,7 +122,7 @@ def port_block(n: int, host: str = "127.0.0.1") -> int:
 
     The stand-in binds one ephemeral port per vehicle before the bridge opens its udpin
     ports; a block inside the ephemeral range can be taken from under the bridge (seen at
-    N = 100: one vehicle never connected). ``guidance.ports.free_udp_base`` avoids it.
+    N = 100: one vehicle never connected). ``guidance.runtime.ports.free_udp_base`` avoids it.
     """
     from guidance.runtime.ports import free_udp_base
 
@@ -285,39 +284,6 @@ def match(rec: dict, arrivals: np.ndarray, rot: np.ndarray, sysids: np.ndarray, 
 
 
 # ----------------------------------------------------------------------------- one run
-class Proc:
-    """A child with its output in a file; stopped by its own PID only."""
-
-    def __init__(self, name: str, cmd: list[str], log: Path, env: dict | None = None) -> None:
-        self.name, self.cmd, self.log = name, cmd, log
-        self._f = open(log, "wb")
-        self.p = subprocess.Popen(cmd, stdout=self._f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
-                                  env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
-        self.pid = self.p.pid
-
-    def alive(self) -> bool:
-        return self.p.poll() is None
-
-    def text(self) -> str:
-        self._f.flush()
-        return self.log.read_text(errors="replace")
-
-    def wait_for(self, text: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if text in self.text():
-                return True
-            if not self.alive():
-                return False
-            time.sleep(0.05)
-        return False
-
-    def stop(self, timeout: float = 10.0, sig: int = signal.SIGTERM) -> int | None:
-        rc = stop_child(self.p, timeout, sig)
-        self._f.close()
-        return rc
-
-
 def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
@@ -339,7 +305,6 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     from guidance.contracts.scenario import load_scenario
     from guidance.runtime.zenoh_session import build_config, free_tcp_port
 
-    py = sys.executable
     work.mkdir(parents=True, exist_ok=True)
     port_base = port_block(n)
     side = int(np.ceil(np.sqrt(n)))
@@ -352,7 +317,13 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     tlog = str(work / f"sitl-{n}.tlog")
     rec_path = str(work / f"daemon-{n}.npz")
-    procs: list[Proc] = []
+    procs: list[ChildProcess] = []
+
+    def start(name: str, argv: list[str]) -> ChildProcess:
+        p = ChildProcess(argv, work / f"{name}-{n}.log", name=name, cwd=ROOT).start()
+        procs.append(p)
+        return p
+
     phases: dict[int, str] = {}
     metrics: dict[str, dict] = {}
     result: dict = {"n": n, "publish": publish, "bridges": len(bridge_slices(n, bridges)), "quiet_streams": quiet_streams}
@@ -368,37 +339,29 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     session = None
     subs = []
     try:
-        router = Proc("router", [py, "-m", "guidance", "router", "--listen", ep], work / f"router-{n}.log")
-        procs.append(router)
-        if not router.wait_for("router listening", 20):
-            raise RuntimeError("router did not start:\n" + router.text()[-2000:])
+        start("router", cli_argv("router", "--listen", ep)).wait_ready("router listening", 20)
         session = zenoh.open(build_config("client", [ep], []))
         subs = [session.declare_subscriber(keys.status("*"), on_status),
                 session.declare_subscriber(keys.metrics("*", "*"), on_metrics)]
         zargs = ["--mode", "client", "--connect", ep]
-        sitl = Proc("sitl", [py, "-m", "guidance", "sitl", str(path), "--port-base", str(port_base), "--tlog", tlog,
-                             "--hold-until-flying", "--summary-every", "5"] + zargs, work / f"sitl-{n}.log")
-        procs.append(sitl)
-        if not sitl.wait_for("sitl: ready", 120):
-            raise RuntimeError("stand-in did not start:\n" + sitl.text()[-2000:])
-        daemon = Proc("daemon", [py, str(Path(__file__).resolve()), "--daemon-child", str(path), ep, rec_path, publish],
-                      work / f"daemon-{n}.log")
-        procs.append(daemon)
+        sitl = start("sitl", cli_argv("sitl", str(path), "--port-base", str(port_base), "--tlog", tlog,
+                                      "--hold-until-flying", "--summary-every", "5", *zargs))
+        sitl.wait_ready(READY_PREFIX, 120)
+        daemon = start("daemon", [sys.executable, "-m", "bench.bench_pipeline", "--daemon-child", str(path), ep, rec_path,
+                                  publish])
         t_bridge = time.monotonic()
         bridge_procs = []
         slices = bridge_slices(n, bridges)
         for b, sl in enumerate(slices):
             if len(slices) == 1:
-                cmd = [py, "-m", "guidance", "bridge", str(path)]
+                cmd = cli_argv("bridge", str(path))
             else:  # a slice of the fleet: its vehicles on their default URLs (udpin, port_base + index)
-                cmd = [py, "-m", "guidance", "bridge", str(path), "--only-listed"]
+                cmd = cli_argv("bridge", str(path), "--only-listed")
                 for i in sl:
                     cmd += ["--vehicle", f"{ids[i]}=udpin:{sc.vehicles.host}:{port_base + i}"]
             if quiet_streams:
                 cmd.append("--quiet-streams")
-            bp = Proc("bridge" if len(slices) == 1 else f"bridge{b}", cmd + zargs, work / f"bridge{b}-{n}.log")
-            procs.append(bp)
-            bridge_procs.append(bp)
+            bridge_procs.append(start("bridge" if len(slices) == 1 else f"bridge{b}", cmd + zargs))
         end = t_bridge + bringup_timeout
         last_print = 0.0
         while time.monotonic() < end:
@@ -407,7 +370,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
                 break
             for p in procs:
                 if not p.alive():
-                    raise RuntimeError(f"{p.name} exited:\n" + p.text()[-3000:])
+                    raise RuntimeError(f"{p.name} exited:\n" + p.log_text()[-3000:])
             if time.monotonic() - last_print > 10:
                 last_print = time.monotonic()
                 counts: dict[str, int] = {}
@@ -421,7 +384,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
         result["bringup_s"] = round(time.monotonic() - t_bridge, 1)
         print(f"  N={n}: all {n} flying {result['bringup_s']} s after the bridge started", flush=True)
         time.sleep(settle)
-        os.kill(daemon.pid, signal.SIGUSR1)  # the daemon starts recording its ticks
+        daemon.send_signal(signal.SIGUSR1)  # the daemon starts recording its ticks
         time.sleep(0.5)
         cpu0 = {p.name: cpu_seconds(p.pid) for p in procs}
         me0 = time.process_time()
@@ -443,10 +406,10 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
             "tick_p50_s", "tick_p99_s", "overruns", "missed_ticks", "uavs_live", "uavs_stale")}
         daemon.stop(30)
         if not Path(rec_path).exists():
-            raise RuntimeError("the daemon wrote no record:\n" + daemon.text()[-3000:])
+            raise RuntimeError("the daemon wrote no record:\n" + daemon.log_text()[-3000:])
         for bp in bridge_procs:
             bp.stop(60)
-        sitl_summary = [ln for ln in sitl.text().splitlines() if ln.startswith("sitl: ")]
+        sitl_summary = [ln for ln in sitl.log_text().splitlines() if ln.startswith("sitl: ")]
         sitl.stop(30)
         result["sitl_summary"] = sitl_summary[-1] if sitl_summary else ""
     finally:

@@ -23,7 +23,7 @@ machine) and at least 99.5 % of the expected messages. The load average is print
 and after: on a shared machine, a FAIL at low stand-in CPU means it was waiting for the
 core, not saturated. Run::
 
-    python bench/bench_sitl.py --counts 500,1000,1500,2000,2500 --seconds 10 --warmup 3
+    python -m bench.bench_sitl --counts 500,1000,1500,2000,2500 --seconds 10 --warmup 3   (from the repository root)
 """
 
 from __future__ import annotations
@@ -31,21 +31,18 @@ from __future__ import annotations
 import argparse
 import os
 import select
-import signal
 import socket
 import struct
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from guidance.contracts.mavcodec import _crc16, frame, msg_type  # noqa: E402
-from sitl.cli import READY_PREFIX  # noqa: E402
-from tests.support.sitl import free_udp_base  # noqa: E402
+from bench.proc import cpu_seconds
+from guidance.contracts.mavcodec import crc16, frame, msg_type
+from guidance.runtime.ports import free_udp_base
+from guidance.runtime.processes import ChildProcess, cli_argv
+from sitl.cli import READY_PREFIX
 
 SCENARIO = """
 [scenario]
@@ -63,11 +60,6 @@ start = [0.0, 0.0]
 GPI = 33
 SPT = msg_type(84)
 GPI_PERIOD = 0.1
-
-
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _core_busy(core: int) -> tuple[float, float]:
@@ -92,10 +84,9 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
             s.bind(("127.0.0.1", base + i))
             s.setblocking(False)
             socks.append(s)
-        cmd = [sys.executable, "-m", "guidance", "sitl", str(path), "--port-base", str(base), "--no-world", "-q",
-               "--summary-every", "3600"]
-        out = open(Path(tmp) / "sitl.out", "w")  # a file, not a pipe: nobody reads it while we measure
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        argv = cli_argv("sitl", str(path), "--port-base", str(base), "--no-world", "-q", "--summary-every", "3600")
+        # Its output goes to a file, not a pipe: nobody reads it while we measure.
+        proc = ChildProcess(argv, Path(tmp) / "sitl.out", name="sitl").start()
         ncpu = os.cpu_count() or 1
         pinned = pin and ncpu >= 2
         if pinned:
@@ -103,38 +94,20 @@ def run_count(n: int, seconds: float, warmup: float, pin: bool) -> dict:
             os.sched_setaffinity(0, {1})
         ep = select.epoll()
         try:
-            _wait_ready(proc, Path(tmp) / "sitl.out")
+            proc.wait_ready(READY_PREFIX, 120.0)  # a loaded machine can take seconds to import
             for i, s in enumerate(socks):
                 ep.register(s.fileno(), select.EPOLLIN)
             r = _measure(n, proc, socks, ep, seconds, warmup)
             r["pinned"] = pinned
-            r["sitl_out"] = (Path(tmp) / "sitl.out").read_text()[-2000:]
+            r["sitl_out"] = proc.log_text()[-2000:]
             return r
         finally:
-            if proc.poll() is None:
-                os.kill(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait(5)
-            out.close()
+            proc.stop(10.0)
             ep.close()
             for s in socks:
                 s.close()
             if pinned:
                 os.sched_setaffinity(0, set(range(ncpu)))
-
-
-def _wait_ready(proc: subprocess.Popen, out: Path, timeout_s: float = 120.0) -> None:
-    """Until the stand-in prints its ready line (a loaded machine can take seconds to import)."""
-    deadline = time.monotonic() + timeout_s
-    while READY_PREFIX not in out.read_text():
-        if proc.poll() is not None:
-            raise RuntimeError(f"stand-in exited with {proc.returncode}: {out.read_text()[-2000:]}")
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"stand-in not ready after {timeout_s:.0f} s")
-        time.sleep(0.05)
 
 
 def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
@@ -171,11 +144,11 @@ def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
         now = monotonic()
         if now >= t_end:
             break
-        if proc.poll() is not None:
+        if not proc.alive():
             raise RuntimeError(f"stand-in exited with {proc.returncode}")
         if not measuring and now >= t_measure:
             measuring = True
-            cpu0 = (_cpu_s(proc.pid), now, os.times(), _core_busy(0))
+            cpu0 = (cpu_seconds(proc.pid), now, os.times(), _core_busy(0))
             first_gpi = [None] * n
             gaps = gaps_late = gpi_count = rx = 0
         for fd, _ in poll(max(0.0, min(next_sp, t_end) - now), 4096):
@@ -206,7 +179,7 @@ def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
                     end = off + 12 + plen
                     rx += 1
                     if data[off + 7] == GPI and not data[off + 8] and not data[off + 9]:
-                        if _crc16(crc_extra_gpi, _crc16(data[off + 1:end - 2])) != (data[end - 2] | (data[end - 1] << 8)):
+                        if crc16(crc_extra_gpi, crc16(data[off + 1:end - 2])) != (data[end - 2] | (data[end - 1] << 8)):
                             bad += 1
                         else:
                             boot = unpack_boot(data, off + 10)[0]
@@ -239,7 +212,7 @@ def _measure(n, proc, socks, ep, seconds, warmup) -> dict:
                 seq[i] = (seq[i] + 1) & 0xFF
     t1 = os.times()
     busy1 = _core_busy(0)
-    cpu1 = (_cpu_s(proc.pid), monotonic())
+    cpu1 = (cpu_seconds(proc.pid), monotonic())
     wall = cpu1[1] - cpu0[1]
     rtfs = [(last_gpi[i][1] - first_gpi[i][1]) / 1000.0 / (last_gpi[i][0] - first_gpi[i][0])
             for i in range(n) if first_gpi[i] is not None and last_gpi[i][0] > first_gpi[i][0] + 1.0]

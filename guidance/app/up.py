@@ -24,23 +24,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
-import subprocess
 import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
-from guidance.contracts import wire
+from guidance.app.view import LiveView
 from guidance.contracts.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
-from guidance.offline.analysis import clearances, pairwise_min
 from guidance.runtime.ports import free_tcp_port, free_udp_base
-from guidance.runtime.signals import stop_child, stop_on_signals
+from guidance.runtime.processes import ChildProcess, cli_argv
+from guidance.runtime.signals import stop_on_signals
 from guidance.runtime.zenoh_session import router_config
 
 log = logging.getLogger("guidance.up")
@@ -64,141 +60,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="give up if the vehicles are not all flying after S seconds (default 60)")
     p.add_argument("--no-status", action="store_true", help="no live status view (log lines instead)")
     p.set_defaults(func=cmd_up)
-
-
-@dataclass
-class Part:
-    """One child process of the stack, with its log file."""
-
-    name: str
-    argv: list[str]
-    log_path: Path
-    proc: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        log.info("started %s (pid %d): %s", self.name, self.proc.pid, " ".join(self.argv[3:]))
-
-    @property
-    def returncode(self) -> int | None:
-        return None if self.proc is None else self.proc.poll()
-
-    def stop(self, timeout_s: float) -> int | None:
-        """SIGTERM (a controlled stop), then SIGKILL after ``timeout_s``; only our own PID."""
-        if self.proc is None:
-            return None
-        rc = stop_child(self.proc, timeout_s, log=log)
-        self._log.close()
-        log.info("%s stopped (exit %s)", self.name, rc)
-        return rc
-
-    def tail(self, lines: int = 15) -> str:
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-
-def _decoded(sample: zenoh.Sample, kind: type):  # noqa: ANN202 - a wire payload or None
-    """The sample's payload decoded as ``kind``; None if malformed (the status view skips it)."""
-    try:
-        return wire.decode(sample.payload.to_bytes(), kind)
-    except wire.WireError:
-        return None
-
-
-@dataclass
-class LiveView:
-    """What the status line shows, fed by Zenoh callbacks that only store the latest sample."""
-
-    scenario: Scenario
-    phases: dict[int, str] = field(default_factory=dict)
-    phase_history: dict[int, list[str]] = field(default_factory=dict)  # each UAV's phases, in order
-    states: dict[int, tuple[float, float]] = field(default_factory=dict)
-    target: tuple[float, float] | None = None
-    obstacles: dict[str, tuple[float, float, float, float, float]] = field(default_factory=dict)
-    world_st: float = 0.0
-    world_running: bool = False
-    world_started: bool = False
-    tick_p50_ms: float | None = None
-    tick_p99_ms: float | None = None
-    min_sep: float = math.inf
-    min_clear: float = math.inf
-    mean_dist: float | None = None
-
-    def on_status(self, s: zenoh.Sample) -> None:
-        m = _decoded(s, wire.VehicleStatus)
-        if m is None:
-            return
-        if self.phases.get(m.id) != m.phase:
-            self.phase_history.setdefault(m.id, []).append(m.phase)
-        self.phases[m.id] = m.phase
-
-    def on_state(self, s: zenoh.Sample) -> None:
-        m = _decoded(s, wire.UavState)
-        if m is None:
-            return
-        self.states[m.id] = (m.x, m.y)
-
-    def on_target(self, s: zenoh.Sample) -> None:
-        m = _decoded(s, wire.Target)
-        if m is None:
-            return
-        self.target = (m.x, m.y)
-
-    def on_obstacle(self, s: zenoh.Sample) -> None:
-        m = _decoded(s, wire.ObstacleState)
-        if m is None:
-            return
-        self.obstacles[m.name] = (m.x, m.y, m.vx, m.vy, m.radius)
-
-    def on_world(self, s: zenoh.Sample) -> None:
-        m = _decoded(s, wire.WorldStatus)
-        if m is None:
-            return
-        self.world_st, self.world_running = m.st, m.running
-        self.world_started = self.world_started or m.running
-
-    def on_metrics(self, s: zenoh.Sample) -> None:
-        m = _decoded(s, wire.Metrics)
-        if m is None:
-            return
-        if m.part == "guidance":
-            p50, p99 = m.values.get("tick_p50_s"), m.values.get("tick_p99_s")
-            if isinstance(p50, (int, float)) and isinstance(p99, (int, float)):
-                self.tick_p50_ms, self.tick_p99_ms = 1e3 * p50, 1e3 * p99
-
-    def update_extrema(self) -> None:
-        """Fold the latest states into the running minima (only while the scenario clock runs)."""
-        if not self.states:
-            return
-        q = np.array(list(self.states.values()))
-        if self.target is not None:
-            self.mean_dist = float(np.mean(np.hypot(*(q - np.array(self.target)).T)))
-        if not self.world_running:
-            return
-        self.min_sep = min(self.min_sep, pairwise_min(q))
-        if self.obstacles:
-            self.min_clear = min(self.min_clear, float(clearances(q, np.array(list(self.obstacles.values()))).min()))
-
-    def line(self) -> str:
-        phases = Counter(self.phases.values())
-        phase_text = " ".join(f"{k}:{v}" for k, v in sorted(phases.items())) or "waiting for vehicles"
-        clock = f"t={self.world_st:6.2f}/{self.scenario.run.duration_s:.1f}s" + ("" if self.world_running else
-                                                                                  " (held)" if not self.world_started else " (done)")
-
-        def m(x: float | None) -> str:
-            return "-" if x is None or math.isinf(x) else f"{x:.3f}m"
-
-        tick = "-" if self.tick_p50_ms is None else f"{self.tick_p50_ms:.2f}/{self.tick_p99_ms:.2f}ms"
-        return (f"{clock} | {phase_text} | min sep {m(self.min_sep)} | min clear {m(self.min_clear)} | "
-                f"mean dist {m(self.mean_dist)} | tick p50/p99 {tick}")
-
-
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "guidance", *args]
 
 
 class LocalStack:
@@ -231,13 +92,13 @@ class LocalStack:
         if backend:
             bridge_args += ["--backend", backend]
         argv = {
-            "record": _cli("-q", "record", scenario_arg, "--out", str(self.run_log), *zenoh_args),
-            "sitl": _cli("sitl", scenario_arg, *count, *sitl_args, *zenoh_args),
-            "daemon": _cli("daemon", scenario_arg, *count, *zenoh_args),
-            "bridge": _cli("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
+            "record": cli_argv("-q", "record", scenario_arg, "--out", str(self.run_log), *zenoh_args),
+            "sitl": cli_argv("sitl", scenario_arg, *count, *sitl_args, *zenoh_args),
+            "daemon": cli_argv("daemon", scenario_arg, *count, *zenoh_args),
+            "bridge": cli_argv("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
         }
         names = [n for n in self.ORDER if record or n != "record"]
-        self.parts = {n: Part(n, argv[n], out_dir / f"{n}.log") for n in names}
+        self.parts = {n: ChildProcess(argv[n], out_dir / f"{n}.log", name=n) for n in names}
         self.view = LiveView(sc)
         self.session: zenoh.Session | None = None
         self._subs: list = []
@@ -252,7 +113,7 @@ class LocalStack:
             self._subs.append(self.session.declare_subscriber(key, cb))
         log.info("Zenoh router on %s; run directory %s", self.endpoint, self.out_dir)
         for part in self.parts.values():
-            part.start()
+            part.start(log)
             if part.name == "record":
                 time.sleep(0.5)  # let the recorder subscribe before anything is published
 
@@ -261,15 +122,15 @@ class LocalStack:
         old = self.parts[name]
         if old.returncode is None:
             raise RuntimeError(f"{name} is still running")
-        part = Part(name, old.argv, old.log_path.with_name(f"{name}-restart{old.log_path.suffix}"))
+        part = ChildProcess(old.argv, old.log_path.with_name(f"{name}-restart{old.log_path.suffix}"), name=name)
         self.parts[name] = part
-        part.start()
+        part.start(log)
 
     def shutdown(self) -> None:
         """Stop in order: bridge (lands the vehicles), daemon, stand-in, recorder; close the router."""
         for name, timeout in (("bridge", 60.0), ("daemon", 10.0), ("sitl", 10.0), ("record", 10.0)):
             if name in self.parts:
-                self.parts[name].stop(timeout)
+                self.parts[name].stop(timeout, log=log)
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
@@ -331,7 +192,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     return FAILED_CRITERIA if summary.get("passed") is False else PASSED
 
 
-def _supervise(parts: dict[str, Part], view: LiveView, sc: Scenario, stop: threading.Event,
+def _supervise(parts: dict[str, ChildProcess], view: LiveView, sc: Scenario, stop: threading.Event,
                args: argparse.Namespace) -> str | None:
     """Watch the run until the scenario ends, a part dies, bring-up times out, or a signal.
 

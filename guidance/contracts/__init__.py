@@ -1,0 +1,1 @@
+"""The contracts every part shares: Zenoh keys and payloads, the scenario schema, frames, MAVLink framing."""

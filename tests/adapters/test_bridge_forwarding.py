@@ -28,10 +28,12 @@ from pymavlink import mavutil
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import load_scenario
+from guidance.runtime.ports import free_udp_base
 from guidance.runtime.zenoh_session import build_config
 from tests.support.bridge import BridgeProcess
-from tests.support.sitl import free_udp_base, sitl_process
+from tests.support.sitl import sitl_process
 from tests.support.stack import write_scenario
+from tests.support.wait import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -91,10 +93,8 @@ def test_fresh_setpoint_reaches_the_vehicle_within_a_few_ms(tmp_path, zenoh_rout
         with sitl_process(str(path), count=2, port_base=port_base, args=["--tlog", tlog]) as sitl, \
                 BridgeProcess(path, [zenoh_router], ["--mode", "client"]) as bridge:
             feeder.start()
-            end = time.monotonic() + 40
-            while time.monotonic() < end and not all(phases.get(u) == "flying" for u in (a, b)):
-                assert bridge.alive(), bridge.log_text()[-3000:]
-                time.sleep(0.05)
+            bridge.wait_for(lambda: all(phases.get(u) == "flying" for u in (a, b)), 40)  # stops early if it exits
+            assert bridge.alive(), bridge.log_text()[-3000:]
             assert all(phases.get(u) == "flying" for u in (a, b)), (phases, bridge.log_text()[-3000:])
 
             # Vehicle a: distinct velocities at 37 ms spacing (no fixed phase against the 50 ms tick).
@@ -188,17 +188,13 @@ def test_a_setpoint_batch_forwards_every_vehicle_at_once(tmp_path, zenoh_router)
         with sitl_process(str(path), count=n, port_base=port_base, args=["--tlog", tlog]) as sitl, \
                 BridgeProcess(path, [zenoh_router], ["--mode", "client"]) as bridge:
             feeder.start()
-            end = time.monotonic() + 40
-            while time.monotonic() < end and not all(phases.get(u) == "flying" for u in ids):
-                assert bridge.alive(), bridge.log_text()[-3000:]
-                time.sleep(0.05)
+            bridge.wait_for(lambda: all(phases.get(u) == "flying" for u in ids), 40)  # stops early if it exits
+            assert bridge.alive(), bridge.log_text()[-3000:]
             assert all(phases.get(u) == "flying" for u in ids), (phases, bridge.log_text()[-3000:])
             measuring.set()
             time.sleep(1.5)
             measuring.clear()
-            end = time.monotonic() + 8
-            while time.monotonic() < end and not any("forward_delay_ms_p50" in m for m in metrics):
-                time.sleep(0.1)
+            wait_until(lambda: any("forward_delay_ms_p50" in m for m in metrics), 8, 0.1)
             quit_.set()
             feeder.join(2.0)
             assert bridge.stop(timeout=20.0) == 0, bridge.log_text()[-3000:]

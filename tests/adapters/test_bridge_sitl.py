@@ -15,19 +15,11 @@ import pytest
 from pymavlink import mavutil
 
 from tests.support.stack import Stack
+from tests.support.wait import wait_until
 
 pytestmark = pytest.mark.slow
 mavlink = mavutil.mavlink
 KEY_HEX = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
-
-
-def until(cond, timeout: float, step: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 def horiz(v) -> float:
@@ -84,7 +76,7 @@ def test_five_px4_vehicles_fly_follow_hover_hold_resume_and_land(tmp_path, zenoh
         t_lost = time.monotonic() - t_quiet
         assert 1.8 < t_lost < 3.5, t_lost
         assert all("lost_s" in st.status[u].detail for u in st.ids)
-        assert until(lambda: all(st.status[u].mode == "LOITER" for u in st.ids), 3.0), st.describe()
+        assert wait_until(lambda: all(st.status[u].mode == "LOITER" for u in st.ids), 3.0), st.describe()
         p_hold = {u: st.truth_pos(u) for u in st.ids}
 
         # Setpoints back: re-entering OFFBOARD, flying, moving again.
@@ -102,7 +94,7 @@ def test_five_px4_vehicles_fly_follow_hover_hold_resume_and_land(tmp_path, zenoh
         for u in st.ids:
             assert st.phases[u][-2:] == ["stopping", "landed"], st.phases[u]
             assert -st.truth_pos(u)[2] < 0.1
-        assert until(lambda: not st.alive, 2.0)
+        assert wait_until(lambda: not st.alive, 2.0)
         assert "hover 1 s, then land" in st.bridge.log_text()
     finally:
         st.close()
@@ -123,7 +115,7 @@ def test_ardupilot_flavour_under_packet_loss_and_guidance_liveliness(tmp_path, z
         token.undeclare()
         assert st.wait_phase("failsafe", 1.5), st.describe()
         assert all("liveliness" in st.status[u].detail for u in st.ids)
-        assert until(lambda: all(st.status[u].mode == "LOITER" for u in st.ids), 3.0), st.describe()
+        assert wait_until(lambda: all(st.status[u].mode == "LOITER" for u in st.ids), 3.0), st.describe()
         token = daemon.liveliness().declare_token(st.keys.alive_guidance("0"))
         assert st.wait_phase("flying", 6.0), st.describe()
         rc = st.bridge.stop(timeout=20.0)
@@ -165,7 +157,7 @@ def test_signing_refuses_unsigned_sender_and_the_bridge_flies(tmp_path, zenoh_ro
             intruder.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
             intruder.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, 0, 0, 0, 5.0, 5.0, 0, 0, 0, 0, 0, 0)
             time.sleep(0.02)
-        assert until(lambda: st.sim.stats["unsigned_rejected"] >= before + 20, 2.0), st.sim.stats
+        assert wait_until(lambda: st.sim.stats["unsigned_rejected"] >= before + 20, 2.0), st.sim.stats
         assert st.sim.fleet.armed[0] and horiz(st.truth_vel(uid)) < 0.2
         assert st.sim.stats["bad_signature"] == 0  # the bridge's own traffic verifies
         fly_and_check_motion(st, seconds=1.5)
@@ -184,7 +176,7 @@ def test_vehicle_reboot_is_detected_and_recovered(tmp_path, zenoh_router):
         st.publishing.set()
         assert st.wait_phase("flying", 8.0), st.describe()
         uid = st.ids[0]
-        assert until(lambda: "waiting_position" in st.phases[uid][1:] and st.phases[uid].index("flying") < len(st.phases[uid]) - 1, 12.0), st.describe()
+        assert wait_until(lambda: "waiting_position" in st.phases[uid][1:] and st.phases[uid].index("flying") < len(st.phases[uid]) - 1, 12.0), st.describe()
         assert st.wait_phase("flying", 25.0), st.describe()
         log_text = st.bridge.log_text()
         assert "rebooted" in log_text or "disarmed unexpectedly" in log_text or "link_lost" in log_text, log_text[-3000:]

@@ -13,13 +13,14 @@ import msgspec
 import zenoh
 from pymavlink import mavutil  # noqa: E402  (after adapters: MAVLink 2)
 
-from adapters.bridge import VehicleBridge, vehicles_from_scenario
 from adapters.links.pymavlink_link import PymavlinkLink, px4_custom_mode
+from adapters.roster import vehicles_from_scenario
 from adapters.urls import parse_url
+from adapters.vehicle import VehicleBridge
 from adapters.zenoh_io import ZenohIO
 from guidance.contracts.scenario import load_scenario
+from guidance.runtime.ports import free_udp_port
 from guidance.runtime.zenoh_session import build_config
-from tests.support.bridge import free_udp_port
 
 mavlink = mavutil.mavlink
 

@@ -9,17 +9,9 @@ import zenoh
 from adapters.zenoh_io import ZenohIO
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
+from tests.support.wait import wait_until
 
 PREFIX = "swarm/test-io"
-
-
-def wait(cond, timeout=3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def test_setpoints_per_key_and_batched_with_validation(session_factory):
@@ -29,7 +21,7 @@ def test_setpoints_per_key_and_batched_with_validation(session_factory):
     try:
         time.sleep(0.3)
         pub.put(k.setpoint(2), wire.encode(wire.Setpoint(t=time.time(), id=2, vx=0.5, vy=-0.25, branch="tracking")))
-        assert wait(lambda: 2 in io.setpoints)
+        assert wait_until(lambda: 2 in io.setpoints, 3.0, 0.01)
         sp = io.setpoints[2]
         assert (sp.vx, sp.vy, sp.branch) == (0.5, -0.25, "tracking")
         assert time.monotonic() - sp.rx < 3.0
@@ -38,13 +30,13 @@ def test_setpoints_per_key_and_batched_with_validation(session_factory):
         pub.put(k.setpoint(3), wire.encode(wire.Setpoint(t=time.time(), id=1, vx=1.0, vy=0.0, branch="tracking")))
         pub.put(k.setpoint(1), b'{"v":1,"t":1.0,"id":1,"vx":NaN,"vy":0,"branch":"hold"}')
         pub.put(k.setpoint(1), b"not json")
-        assert wait(lambda: sum(io.drops.values()) >= 3)
+        assert wait_until(lambda: sum(io.drops.values()) >= 3, 3.0, 0.01)
         assert io.drops["key_id"] == 1 and io.drops["encoding"] >= 1
         assert 1 not in io.setpoints and 3 not in io.setpoints and 9 not in io.setpoints
         batch = wire.SetpointBatch(t=time.time(), ids=[1, 3, 7], vx=[0.1, 0.3, 0.7], vy=[-0.1, -0.3, -0.7],
                                    branch=[0, 1, 2], input_age_s=[0.0, 0.0, 0.0])
         pub.put(k.setpoint_batch("shard0"), wire.encode(batch))
-        assert wait(lambda: 1 in io.setpoints and 3 in io.setpoints)
+        assert wait_until(lambda: 1 in io.setpoints and 3 in io.setpoints, 3.0, 0.01)
         assert (io.setpoints[3].vx, io.setpoints[3].vy, io.setpoints[3].branch) == (0.3, -0.3, "repelling")
         assert 7 not in io.setpoints
     finally:
@@ -58,11 +50,11 @@ def test_guidance_liveliness_tracking(session_factory):
         daemon = session_factory()
         tok_a = daemon.liveliness().declare_token(Keys(PREFIX).alive_guidance("a"))
         tok_b = daemon.liveliness().declare_token(Keys(PREFIX).alive_guidance("b"))
-        assert wait(lambda: io.guidance_alive() is True and len(io.guidance_tokens) == 2)
+        assert wait_until(lambda: io.guidance_alive() is True and len(io.guidance_tokens) == 2, 3.0, 0.01)
         tok_a.undeclare()
-        assert wait(lambda: len(io.guidance_tokens) == 1) and io.guidance_alive() is True
+        assert wait_until(lambda: len(io.guidance_tokens) == 1, 3.0, 0.01) and io.guidance_alive() is True
         tok_b.undeclare()
-        assert wait(lambda: io.guidance_alive() is False)
+        assert wait_until(lambda: io.guidance_alive() is False, 3.0, 0.01)
     finally:
         io.close()
 
@@ -82,14 +74,14 @@ def test_states_statuses_and_alive_tokens(session_factory):
         io.publish_state(wire.UavState(t=time.time(), id=4, x=1.0, y=2.0, z=-10.0, vx=0.1, vy=0.2, vz=0.0, mode="OFFBOARD", armed=True, rx_t=time.time()))
         io.publish_status(wire.VehicleStatus(t=time.time(), id=4, phase="flying"))
         io.declare_alive(4)
-        assert wait(lambda: got["state"] and got["status"] and got["alive"])
+        assert wait_until(lambda: got["state"] and got["status"] and got["alive"], 3.0, 0.01)
         st, enc = got["state"][0]
         assert (st.id, st.x, st.z, st.mode, st.armed) == (4, 1.0, -10.0, "OFFBOARD", True)
         assert enc == wire.encoding_of(wire.UavState)
         assert got["status"][0].phase == "flying"
         assert got["alive"][0] == (k.alive_uav(4), zenoh.SampleKind.PUT)
         io.drop_alive(4)
-        assert wait(lambda: len(got["alive"]) == 2) and got["alive"][1][1] == zenoh.SampleKind.DELETE
+        assert wait_until(lambda: len(got["alive"]) == 2, 3.0, 0.01) and got["alive"][1][1] == zenoh.SampleKind.DELETE
     finally:
         for s in subs:
             s.undeclare()

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import contextlib
-import time
 from collections.abc import Iterator
 
 import zenoh
 
 from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
+from tests.support.wait import wait_until
+
+__all__ = ["client", "router", "wait_matching"]
 
 
 @contextlib.contextmanager
@@ -24,8 +26,8 @@ def router() -> Iterator[str]:
 
 @contextlib.contextmanager
 def client(endpoint: str) -> Iterator[zenoh.Session]:
-    cfg = build_config("client", [endpoint], [])
-    session = zenoh.open(cfg)
+    """A client session connected to ``endpoint`` (closed at exit)."""
+    session = zenoh.open(build_config("client", [endpoint], []))
     try:
         yield session
     finally:
@@ -33,16 +35,5 @@ def client(endpoint: str) -> Iterator[zenoh.Session]:
 
 
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float = 10.0) -> bool:
-    """Wait (bounded) until some subscriber matches the publisher."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if publisher.matching_status.matching:
-            return True
-        time.sleep(0.01)
-    return False
-
-
-def cli_argv(*args: str) -> list[str]:
-    import sys
-
-    return [sys.executable, "-m", "guidance", *args]
+    """Wait (bounded, ``timeout_s`` s) until some subscriber matches the publisher."""
+    return wait_until(lambda: publisher.matching_status.matching, timeout_s, 0.01)

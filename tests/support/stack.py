@@ -1,9 +1,9 @@
 """A live stack for the bridge's integration tests: the stand-in, the bridge, and Zenoh peers.
 
 The stand-in (``sitl.sim.Simulator``) runs in a thread of the test process, so its truth
-(``sim.fleet.pos``, ``vel``) can be read directly; the bridge is a real subprocess
-(``adapters.testing.BridgeProcess``) stopped by its PID; the test publishes setpoints and
-watches states and statuses over a real Zenoh router on a free loopback port.
+(``sim.fleet.pos``, ``vel``) can be read directly; the bridge is a real child process
+(:class:`tests.support.bridge.BridgeProcess`) stopped by its PID; the test publishes
+setpoints and watches states and statuses over a real Zenoh router on a free loopback port.
 """
 
 from __future__ import annotations
@@ -19,8 +19,9 @@ import zenoh
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import load_scenario
+from guidance.runtime.ports import free_udp_base
 from guidance.runtime.zenoh_session import build_config
-from tests.support.bridge import BridgeProcess, free_udp_base
+from tests.support.bridge import BridgeProcess
 
 
 def write_scenario(dir: Path, count: int, port_base: int, extra: str = "", autopilot: str = "px4") -> Path:
@@ -54,7 +55,8 @@ autopilot = "{autopilot}"
 class Stack:
     def __init__(self, tmp: Path, router: str, count: int, extra: str = "", autopilot: str = "px4",
                  bridge_args: list[str] | None = None, sitl_overrides: dict | None = None, start_bridge: bool = True) -> None:
-        from sitl.sim import Simulator, SitlConfig
+        from sitl.config import SitlConfig
+        from sitl.sim import Simulator
 
         self.port_base = free_udp_base(count)
         self.path = write_scenario(tmp, count, self.port_base, extra, autopilot)
@@ -123,14 +125,9 @@ class Stack:
     def wait_phase(self, phase: str | set[str], timeout: float, ids=None) -> bool:
         want = {phase} if isinstance(phase, str) else set(phase)
         ids = self.ids if ids is None else ids
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if all(i in self.status and self.status[i].phase in want for i in ids):
-                return True
-            if not self.bridge.alive():
-                return False
-            time.sleep(0.05)
-        return False
+        # Until every vehicle is in a wanted phase; False at once if the bridge exits.
+        return self.bridge.wait_for(lambda: all(i in self.status and self.status[i].phase in want for i in ids),
+                                    timeout)
 
     def describe(self) -> str:
         return "\n".join(f"uav {i}: {self.phases.get(i)} {self.status.get(i)}" for i in self.ids) + \
@@ -138,6 +135,7 @@ class Stack:
 
     def close(self) -> int:
         rc = self.bridge.stop(timeout=30.0)
+        self.bridge.cleanup()
         self._quit.set()
         self.sim.stop()
         for t in self._threads:

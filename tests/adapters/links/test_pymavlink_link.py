@@ -15,7 +15,7 @@ from pymavlink import mavutil  # noqa: E402  (after adapters: MAVLink 2)
 
 from adapters.links.pymavlink_link import TYPE_MASK_VELOCITY, PymavlinkLink, px4_custom_mode
 from adapters.urls import parse_url
-from tests.support.bridge import free_udp_port
+from guidance.runtime.ports import free_udp_port
 
 mavlink = mavutil.mavlink
 KEY = bytes(range(32))

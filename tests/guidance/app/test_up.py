@@ -12,6 +12,7 @@ from pathlib import Path
 
 from guidance.app.up import LocalStack
 from guidance.contracts.scenario import load_scenario
+from tests.support.wait import wait_until
 
 
 def _alive(pid: int) -> bool:
@@ -20,15 +21,6 @@ def _alive(pid: int) -> bool:
             return f.read().split(") ", 1)[1][0] != "Z"  # a zombie is gone but for its parent's wait
     except FileNotFoundError:
         return False
-
-
-def _wait(cond, timeout: float, step: float = 0.1) -> bool:  # noqa: ANN001
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 def _up(scenario: str, out: Path, timeout: float = 240) -> tuple[subprocess.CompletedProcess, dict, list[int]]:
@@ -97,22 +89,22 @@ def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> 
     try:
         stack.start()
         v = stack.view
-        assert _wait(lambda: v.world_running, 90), f"never flying: {v.phases}"
-        assert _wait(lambda: v.world_st > 3.0, 20)
+        assert wait_until(lambda: v.world_running, 90, 0.1), f"never flying: {v.phases}"
+        assert wait_until(lambda: v.world_st > 3.0, 20, 0.1)
         daemon = stack.parts["daemon"]
-        os.kill(daemon.proc.pid, 9)  # a crash, not a controlled stop
-        daemon.proc.wait(5)
+        os.kill(daemon.pid, 9)  # a crash, not a controlled stop
+        daemon.wait(5)
         # The daemon's liveliness token vanishes with it: the bridges hold (hover in place)
         # at once; setpoints going stale alone would give hover after stale_s.
-        assert _wait(lambda: all(p in ("hover", "failsafe") for p in v.phases.values()), 5), v.phases
+        assert wait_until(lambda: all(p in ("hover", "failsafe") for p in v.phases.values()), 5, 0.1), v.phases
         time.sleep(0.5)  # braking
         before = dict(v.states)
         time.sleep(1.0)
         moved = {uid: ((x - before[uid][0]) ** 2 + (y - before[uid][1]) ** 2) ** 0.5 for uid, (x, y) in v.states.items()}
         assert max(moved.values()) < 0.2, moved  # hovering, although the target flies on
         stack.restart("daemon")
-        assert _wait(lambda: len(v.phases) == 3 and all(p == "flying" for p in v.phases.values()), 20), v.phases
-        assert _wait(lambda: v.world_started and not v.world_running, 30)  # the scenario runs to its end
+        assert wait_until(lambda: len(v.phases) == 3 and all(p == "flying" for p in v.phases.values()), 20, 0.1), v.phases
+        assert wait_until(lambda: v.world_started and not v.world_running, 30, 0.1)  # the scenario runs to its end
     finally:
         stack.shutdown()
     assert not stack.crashed(), {n: p.tail() for n, p in stack.parts.items()}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import subprocess
 import time
@@ -18,25 +17,20 @@ from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.logs.record import Recorder, sender_time
 from guidance.logs.runlog import RunLogWriter, read_run_log
-from tests.support.router import cli_argv, client, router, wait_matching
+from guidance.runtime.processes import ChildProcess, cli_argv
+from tests.support.router import client, router, wait_matching
+from tests.support.wait import wait_until
 
 PREFIX = "swarm/rec-test"
 KEYS = Keys(PREFIX)
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
-def _start_recorder(endpoint: str, out: Path, log_path: Path, flush_s: float) -> subprocess.Popen:
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cli_argv("record", "--prefix", PREFIX, "--out", str(out), "--flush-s", str(flush_s),
-                                         "--mode", "client", "--connect", endpoint),
-                                stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and "recording" not in log_path.read_text(errors="replace"):
-        if proc.poll() is not None:
-            pytest.fail(f"record exited early: {log_path.read_text()}")
-        time.sleep(0.02)
-    assert "recording" in log_path.read_text(), log_path.read_text()
-    return proc
+def _start_recorder(endpoint: str, out: Path, log_path: Path, flush_s: float) -> ChildProcess:
+    rec = ChildProcess(cli_argv("record", "--prefix", PREFIX, "--out", str(out), "--flush-s", str(flush_s),
+                                "--mode", "client", "--connect", endpoint), log_path, name="record").start()
+    rec.wait_ready("recording", 20)  # raises with its log if it exits or times out first
+    return rec
 
 
 def _publish_states(session: zenoh.Session, n: int) -> list[bytes]:
@@ -50,16 +44,6 @@ def _publish_states(session: zenoh.Session, n: int) -> list[bytes]:
     return sent
 
 
-def _stop(proc: subprocess.Popen, sig: int) -> int:
-    os.kill(proc.pid, sig)
-    try:
-        return proc.wait(timeout=20)
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
-
-
 def test_sigterm_loses_nothing_and_closes_the_log(tmp_path: Path) -> None:
     out, logp = tmp_path / "run.mcap", tmp_path / "record.log"
     with router() as ep, client(ep) as s:
@@ -67,10 +51,9 @@ def test_sigterm_loses_nothing_and_closes_the_log(tmp_path: Path) -> None:
         try:
             sent = _publish_states(s, 2000)
             time.sleep(0.3)  # in flight on loopback; SIGTERM drains whatever the recorder has received
-            rc = _stop(proc, signal.SIGTERM)
+            rc = proc.stop(20, signal.SIGTERM)
         finally:
-            if proc.poll() is None:
-                _stop(proc, signal.SIGKILL)
+            proc.stop(5, signal.SIGKILL)  # only if it still runs
     assert rc == 0, logp.read_text()
     rl = read_run_log(out)
     assert not rl.truncated and rl.problems == []
@@ -90,10 +73,9 @@ def test_a_crash_loses_at_most_the_last_flush_interval(tmp_path: Path) -> None:
         try:
             sent = _publish_states(s, 500)
             time.sleep(1.0)  # several flush intervals
-            rc = _stop(proc, signal.SIGKILL)  # no handler runs: only what was flushed survives
+            rc = proc.stop(20, signal.SIGKILL)  # no handler runs: only what was flushed survives
         finally:
-            if proc.poll() is None:
-                _stop(proc, signal.SIGKILL)
+            proc.stop(5, signal.SIGKILL)  # only if it still runs
     assert rc == -signal.SIGKILL
     rl = read_run_log(out)
     assert rl.truncated  # no summary section: the reader says so and keeps every complete chunk
@@ -113,9 +95,7 @@ def test_recorder_writes_sender_time_liveliness_and_every_key(tmp_path: Path) ->
             op.put(b"not json at all")
             ps.put("swarm/other/target", b"outside the prefix")
             token = ps.liveliness().declare_token(KEYS.alive_uav(3))
-            deadline = time.monotonic() + 10
-            while rec.written + len(rec._queue) < 3 and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: rec.written + len(rec._queue) >= 3, 10, 0.01)
             token.undeclare()
             time.sleep(0.3)
         finally:

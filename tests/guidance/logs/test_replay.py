@@ -14,7 +14,9 @@ from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.logs.replay import parse_only, plan_replay, replay
 from guidance.logs.runlog import RunLogWriter, read_run_log
-from tests.support.router import cli_argv, client, router
+from guidance.runtime.processes import cli_argv
+from tests.support.router import client, router
+from tests.support.wait import wait_until
 
 PREFIX = "swarm/rp"
 KEYS = Keys(PREFIX)
@@ -68,9 +70,7 @@ def test_replay_timing_in_process(tmp_path: Path) -> None:
     with router() as ep, client(ep) as sub, client(ep) as pub:
         _h = _collect(sub, f"{PREFIX}/**", got)
         stats = replay(pub, items, speed=2.0, wait_matching_s=10.0)
-        deadline = time.monotonic() + 5
-        while len(got) < len(items) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(got) >= len(items), 5, 0.01)
         _h.undeclare()
     assert stats.put == len(items) == 22 and len(got) == 22
     assert [g[1] for g in got] == [i.key for i in items]
@@ -102,9 +102,7 @@ def test_replay_cli_only_prefix_speed_and_restamp(tmp_path: Path) -> None:
         p = subprocess.run(cli_argv("replay", str(log), "--only", "target,obstacle/*", "--prefix", "swarm/moved",
                                     "--speed", "4", "--from", "0.5", "--restamp", "--wait-matching", "10",
                                     "--mode", "client", "--connect", ep), capture_output=True, text=True, timeout=60)
-        deadline = time.monotonic() + 5
-        while len(got) < 18 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(got) >= 18, 5, 0.01)
         _h.undeclare()
     assert p.returncode == 0, p.stderr
     keys = [g[1] for g in got]

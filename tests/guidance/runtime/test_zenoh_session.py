@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import signal
-import subprocess
-import sys
 import threading
 import time
 
 import pytest
 import zenoh
 
+from guidance.runtime.processes import ChildProcess, cli_argv
 from guidance.runtime.zenoh_session import (
     DEFAULT_ENDPOINT,
     add_zenoh_arguments,
@@ -47,10 +46,9 @@ def test_flags_override_and_cfg_inserts() -> None:
 def test_router_command_relays_between_clients() -> None:
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "guidance", "router", "--listen", ep],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = ChildProcess(cli_argv("router", "--listen", ep), name="router").start()
     try:
-        assert "router listening on" in proc.stdout.readline()
+        proc.wait_ready("router listening on", 30)
         got: list[bytes] = []
         arrived = threading.Event()
 
@@ -67,8 +65,9 @@ def test_router_command_relays_between_clients() -> None:
             sub.undeclare()
         assert got and got[0] == b"hello"
     finally:
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0
+        rc = proc.stop(10, signal.SIGTERM)
+        proc.cleanup()
+    assert rc == 0, proc.log_text()
 
 
 def test_two_parts_with_default_settings_meet_through_a_router() -> None:

@@ -1,0 +1,22 @@
+"""``wait_until``: the one bounded poll the tests use to wait for a condition."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+__all__ = ["wait_until"]
+
+
+def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0, interval_s: float = 0.05) -> bool:
+    """Poll ``predicate`` every ``interval_s`` (s) until it is true or ``timeout_s`` (s) passes.
+
+    Returns whether it became true; it is checked once more at the deadline, so a condition
+    that holds just as time runs out still counts.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return bool(predicate())
