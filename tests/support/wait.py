@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-__all__ = ["wait_until"]
+__all__ = ["wait_until", "expect_within"]
 
 
 def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0, interval_s: float = 0.05) -> bool:
@@ -20,3 +20,10 @@ def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0, interval
             return True
         time.sleep(interval_s)
     return bool(predicate())
+
+
+def expect_within(predicate: Callable[[], object], timeout_s: float = 5.0, what: str = "condition",
+                  interval_s: float = 0.005) -> None:
+    """:func:`wait_until`, failing the test with ``what`` when ``timeout_s`` (s) passes first."""
+    if not wait_until(predicate, timeout_s, interval_s):
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")

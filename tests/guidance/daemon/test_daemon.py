@@ -27,6 +27,7 @@ from guidance.daemon.service import GuidanceDaemon
 from guidance.daemon.shards import ClaimConflict, format_uav_spec, parse_uav_spec
 from guidance.runtime.zenoh_session import build_config
 from tests.support.router import router
+from tests.support.wait import expect_within
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -68,14 +69,6 @@ def scenario_for_test(**guidance: float):
         guidance=msgspec.structs.replace(sc.guidance, **guidance))
 
 
-def wait_until(pred, timeout_s: float = 5.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
 
 class Collector:
     """Latest setpoint per UAV id (decoded with wire.decode), plus every batch."""
@@ -97,7 +90,7 @@ class Collector:
         self.batches.append(wire.decode(sample.payload.to_bytes(), wire.SetpointBatch))
 
     def wait_tick(self, t: float, ids, timeout_s: float = 5.0) -> dict[int, wire.Setpoint]:
-        wait_until(lambda: all(i in self.latest and self.latest[i].t == t for i in ids), timeout_s,
+        expect_within(lambda: all(i in self.latest and self.latest[i].t == t for i in ids), timeout_s,
                    f"setpoints of tick {t} for {len(list(ids))} UAVs")
         return {i: self.latest[i] for i in ids}
 
@@ -129,12 +122,12 @@ def wait_subscribed(net: zenoh.Session, *daemons: GuidanceDaemon) -> None:
     """
     for d in daemons:
         token = d.keys.alive_guidance(d.shard)
-        wait_until(lambda: any(r.ok is not None for r in net.liveliness().get(token, timeout=1.0)),
+        expect_within(lambda: any(r.ok is not None for r in net.liveliness().get(token, timeout=1.0)),
                    what=f"the router to know {token}")
         for key in (d.keys.state("0"), d.keys.state_batch("x"), d.keys.target, d.keys.obstacle("x"), d.keys.world):
             p = net.declare_publisher(key)
             try:
-                wait_until(lambda: p.matching_status.matching, what=f"a subscriber on {key}")
+                expect_within(lambda: p.matching_status.matching, what=f"a subscriber on {key}")
             finally:
                 p.undeclare()
 
@@ -178,7 +171,7 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
         world.target(-1.0, 0.2, 0.0, 1.0)
         for name, row in zip(("a", "b"), obstacles.tolist()):
             world.obstacle(name, *row)
-        wait_until(lambda: received(d) == 43, what="all inputs")
+        expect_within(lambda: received(d) == 43, what="all inputs")
         clock.t += 0.03
         r = d.tick_once()
         expected = law.evaluate(pos, np.array([-1.0, 0.2]), np.array([0.0, 1.0]), obstacles, sc.law_params)
@@ -190,7 +183,7 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
             assert got[i].branch == law.BRANCH_NAMES[expected.branch[k]]
             assert got[i].input_age_s == pytest.approx(0.03, abs=0.02)
             assert got[i].reason == ""
-        wait_until(lambda: any(b.t == r.t for b in out.batches), what="the batch")
+        expect_within(lambda: any(b.t == r.t for b in out.batches), what="the batch")
         batch = next(b for b in out.batches if b.t == r.t)
         assert batch.ids == ids
         np.testing.assert_array_equal(np.c_[batch.vx, batch.vy], expected.setpoints)
@@ -211,7 +204,7 @@ def test_shard_uses_neighbours_outside_it_and_batched_states(sessions):
             t=time.time(), ids=[1, 2, 3], x=pos[:, 0].tolist(), y=pos[:, 1].tolist(), z=[0.0] * 3,
             vx=[0.0] * 3, vy=[0.0] * 3, vz=[0.0] * 3)))
         World(net, keys).target(3.0, 0.0, 0.0, 0.0)
-        wait_until(lambda: received(d) == 2, what="batch and target")
+        expect_within(lambda: received(d) == 2, what="batch and target")
         r = d.tick_once()
         expected = law.evaluate(pos, np.array([3.0, 0.0]), np.zeros(2), np.zeros((0, 5)), sc.law_params)
         assert r.ids.tolist() == [1, 2]
@@ -233,12 +226,12 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
     token = net.liveliness().declare_token(keys.alive_uav(1))  # UAV 1's link is up...
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
         wait_subscribed(net, d)
-        wait_until(lambda: "1" in d.alive_uavs, what="UAV 1's liveliness token")
+        expect_within(lambda: "1" in d.alive_uavs, what="UAV 1's liveliness token")
         pos = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]])
         vel = np.array([[1.0, 0.5], [0.0, 0.0], [0.0, 0.0]])
         world.states([1, 2, 3], pos, vel)
         world.target(5.0, 5.0, 0.0, 0.0)
-        wait_until(lambda: received(d) == 4, what="inputs at t=1000")
+        expect_within(lambda: received(d) == 4, what="inputs at t=1000")
         tgt = (np.array([5.0, 5.0]), np.zeros(2))
 
         clock.t = 1000.4  # all fresh: used as received
@@ -247,7 +240,7 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
         # ...then only UAVs 2 and 3 keep reporting.
         clock.t = 1000.6
         world.states([2, 3], pos[1:], vel[1:])
-        wait_until(lambda: received(d) == 6, what="fresh states of 2 and 3")
+        expect_within(lambda: received(d) == 6, what="fresh states of 2 and 3")
         clock.t = 1000.8  # UAV 1 is 0.8 s old: dead-reckoned q + v * age
         with caplog.at_level(logging.WARNING, logger="guidance.daemon"):
             r = d.tick_once()
@@ -265,11 +258,11 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
         assert any("UAV 1" in m and "DROPPED" in m and "still present" in m for m in caplog.messages)
         assert d.metrics()["uavs_dropped"] == 1 and d.metrics()["uavs_live"] == 2
         token.undeclare()
-        wait_until(lambda: "1" not in d.alive_uavs, what="UAV 1's token to go")
+        expect_within(lambda: "1" not in d.alive_uavs, what="UAV 1's token to go")
         assert "absent" in d._liveliness_text(1)
         # It comes back with a fresh state.
         world.states([1, 2, 3], pos, vel)
-        wait_until(lambda: received(d) == 9, what="UAV 1 back")
+        expect_within(lambda: received(d) == 9, what="UAV 1 back")
         clock.t = 1001.1
         assert d.tick_once().law_ids.tolist() == [1, 2, 3]
 
@@ -284,12 +277,12 @@ def test_stale_target_means_hold_with_a_reason(sessions):
         wait_subscribed(net, d)
         pos, vel = swarm(5, seed=3)
         world.states([1, 2, 3, 4, 5], pos, vel)
-        wait_until(lambda: received(d) == 5, what="states")
+        expect_within(lambda: received(d) == 5, what="states")
         r = d.tick_once()  # no target yet
         got = out.wait_tick(r.t, [1, 2, 3, 4, 5])
         assert all(sp.branch == "hold" and sp.vx == 0.0 and sp.vy == 0.0 and "no target" in sp.reason for sp in got.values())
         world.target(1.0, 1.0, 0.5, 0.0)
-        wait_until(lambda: received(d) == 6, what="target")
+        expect_within(lambda: received(d) == 6, what="target")
         clock.t = 1000.9
         r = d.tick_once()
         got = out.wait_tick(r.t, [1, 2, 3, 4, 5])
@@ -315,7 +308,7 @@ def test_stale_obstacle_is_extrapolated_then_removed(sessions):
         world.states([1, 2], pos, np.zeros((2, 2)))
         world.target(3.0, 0.0, 0.0, 0.0)
         world.obstacle("rock", 0.5, 0.3, -1.0, 0.25, 0.1)
-        wait_until(lambda: received(d) == 4, what="inputs")
+        expect_within(lambda: received(d) == 4, what="inputs")
         clock.t = 1000.3
         np.testing.assert_array_equal(d.tick_once().obstacles, [[0.5, 0.3, -1.0, 0.25, 0.1]])
         clock.t = 1001.0  # 1.0 s > obstacle_stale_s: dead-reckoned
@@ -347,7 +340,7 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as one:
         wait_subscribed(net, one)
         publish_inputs()
-        wait_until(lambda: received(one) == 62, what="inputs at the single daemon")
+        expect_within(lambda: received(one) == 62, what="inputs at the single daemon")
         r = one.tick_once()
         single = out.wait_tick(r.t, ids)
     assert {sp.branch for sp in single.values()} == {"tracking", "repelling"}
@@ -357,7 +350,7 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
     with a, b:
         wait_subscribed(net, a, b)
         publish_inputs()  # again, for the newcomers: the network keeps no history
-        wait_until(lambda: received(a) == 62 and received(b) == 62, what="inputs at both shards")
+        expect_within(lambda: received(a) == 62 and received(b) == 62, what="inputs at both shards")
         ra, rb = a.tick_once(t=5.0), b.tick_once(t=5.0)
         assert ra.ids.tolist() == list(range(1, 31)) and rb.ids.tolist() == list(range(31, 61))
         sharded = out.wait_tick(5.0, ids)
@@ -433,7 +426,7 @@ def test_an_overrunning_tick_is_counted_and_slots_skipped(sessions):
             t=time.time(), ids=list(range(n)), x=pos[:, 0].tolist(), y=pos[:, 1].tolist(), z=[0.0] * n,
             vx=vel[:, 0].tolist(), vy=vel[:, 1].tolist(), vz=[0.0] * n)))
         World(net, keys).target(0.0, 0.0, 0.0, 0.0)
-        wait_until(lambda: received(d) == 2, what="inputs")
+        expect_within(lambda: received(d) == 2, what="inputs")
         d.run(threading.Event(), duration_s=0.5)
     assert d.last_counts["own"] == n
     assert d.overruns > 0 and d.missed_ticks > 0
@@ -475,25 +468,25 @@ def test_tick_inputs_name_the_samples_each_tick_used(sessions):
         wait_subscribed(net, d)
         put_state(1, 4000.1, 0.0)
         put_state(2, 4000.2, 2.0)
-        wait_until(lambda: received(d) == 2, what="per-UAV states")
+        expect_within(lambda: received(d) == 2, what="per-UAV states")
         d.tick_once()  # no target yet: holds, and gives UAVs 1 and 2 the first slots
-        wait_until(lambda: len(records) == 1, what="the hold tick's record")
+        expect_within(lambda: len(records) == 1, what="the hold tick's record")
         assert records[0].target_t is None and records[0].reason == "no target received yet"
         assert records[0].ids() == [1, 2] and records[0].stamps() == [4000.1, 4000.2]
         put_batch(5000.0)
         net.put(keys.target, wire.encode(wire.Target(t=4001.0, x=5.0, y=5.0, vx=0.0, vy=0.0)))
         put_obstacle("a", 4002.0)
         put_obstacle("b", 4002.5)
-        wait_until(lambda: received(d) == 6, what="inputs at t=1000")
+        expect_within(lambda: received(d) == 6, what="inputs at t=1000")
         clock.t = 1000.6  # everything again but UAV 1 and obstacle a, with new stamps
         put_state(2, 4010.2, 2.0)
         put_batch(5010.0)
         net.put(keys.target, wire.encode(wire.Target(t=4011.0, x=5.0, y=5.0, vx=0.0, vy=0.0)))
         put_obstacle("b", 4012.5)
-        wait_until(lambda: received(d) == 10, what="inputs at t=1000.6")
+        expect_within(lambda: received(d) == 10, what="inputs at t=1000.6")
         clock.t = 1000.8
         r = d.tick_once()
-        wait_until(lambda: len(records) == 2, what="the second tick's record")
+        expect_within(lambda: len(records) == 2, what="the second tick's record")
         rec = records[1]
         assert encodings == {wire.encoding_of(wire.TickInputs)}
         assert rec.t == r.t and rec.shard == d.shard and rec.reason == ""
@@ -525,11 +518,11 @@ def test_tick_inputs_can_be_turned_off(sessions):
                             claim_timeout_s=0.2) as d:
             wait_subscribed(net, d)
             World(net, keys).states([1], [[0.0, 0.0]], [[0.0, 0.0]])
-            wait_until(lambda: received(d) >= 1, what="a state")
+            expect_within(lambda: received(d) >= 1, what="a state")
             r = d.tick_once()
             out.wait_tick(r.t, [1])
             if publish_inputs:
-                wait_until(lambda: got == [keys.tick_inputs(d.shard)], what="the record")
+                expect_within(lambda: got == [keys.tick_inputs(d.shard)], what="the record")
             else:
                 time.sleep(0.2)
                 assert got == []
@@ -555,19 +548,19 @@ def test_world_clock_held_or_over_means_hold(sessions):
         world.states(ids, pos, vel)
         world.target(-1.0, 0.0, 0.0, 1.0)
         world_clock(0.0, False)
-        wait_until(lambda: received(d) == 4 and d._world is not None, what="inputs and the world clock")
+        expect_within(lambda: received(d) == 4 and d._world is not None, what="inputs and the world clock")
         r = d.tick_once()
         got = out.wait_tick(r.t, ids)
         assert all((sp.branch, sp.vx, sp.vy) == ("hold", 0.0, 0.0) for sp in got.values())
         assert "not started" in got[1].reason
         world_clock(0.05, True)
-        wait_until(lambda: d._world[1].running, what="the clock running")
+        expect_within(lambda: d._world[1].running, what="the clock running")
         r = d.tick_once()
         got = out.wait_tick(r.t, ids)
         expected = law.evaluate(pos, np.array([-1.0, 0.0]), np.array([0.0, 1.0]), None, sc.law_params)
         assert [(got[i].vx, got[i].vy) for i in ids] == [tuple(u) for u in expected.setpoints.tolist()]
         world_clock(8.0, False)
-        wait_until(lambda: not d._world[1].running, what="the clock stopped")
+        expect_within(lambda: not d._world[1].running, what="the clock stopped")
         r = d.tick_once()
         got = out.wait_tick(r.t, ids)
         assert all(sp.branch == "hold" for sp in got.values()) and "over" in got[1].reason

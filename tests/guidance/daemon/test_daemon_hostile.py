@@ -29,6 +29,7 @@ from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import load_scenario
 from guidance.daemon.service import GuidanceDaemon
 from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
+from tests.support.wait import expect_within, wait_until
 
 IDS = list(range(1, 13))
 RNG = np.random.default_rng(11)
@@ -108,9 +109,7 @@ def net():
         n.put(n.keys.target, msgspec.json.encode({"v": 1, "t": time.time(), **TARGET}))
         n.put(n.keys.obstacle("rock"), msgspec.json.encode({"v": 1, "t": time.time(), **OBSTACLE}))
         # Only a tick after every valid input was stored can give the law's setpoints for all of them.
-        deadline = time.monotonic() + 10
-        while n.daemon.inputs.counters()["decoded"] < len(IDS) + 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: n.daemon.inputs.counters()["decoded"] >= len(IDS) + 2, 10.0, 0.01)
         assert_setpoints_correct(n, since=time.time())
         yield n
     finally:
@@ -118,13 +117,8 @@ def net():
 
 
 def assert_setpoints_correct(n: Net, since: float, timeout_s: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if all(i in n.latest and n.latest[i].t > since for i in IDS):
-            break
-        time.sleep(0.01)
-    else:
-        raise AssertionError("no fresh setpoints for every valid UAV")
+    expect_within(lambda: all(i in n.latest and n.latest[i].t > since for i in IDS), timeout_s,
+                  "fresh setpoints for every valid UAV", 0.01)
     for k, i in enumerate(IDS):
         sp = n.latest[i]
         assert (sp.vx, sp.vy) == tuple(n.expected.setpoints[k].tolist()), f"UAV {i}"
@@ -225,9 +219,7 @@ def test_hostile_payloads_are_dropped_and_setpoints_stay_correct(net, payloads):
     before_dropped = sum(net.daemon.inputs.counters()["dropped"].values())
     for kind, chunk, raw in payloads:
         net.put(net.key(kind, chunk), raw)
-    deadline = time.monotonic() + 5
-    while net.counted() - before_counted < len(payloads) and time.monotonic() < deadline:
-        time.sleep(0.005)
+    wait_until(lambda: net.counted() - before_counted >= len(payloads), 5.0, 0.005)
     # Every hostile sample is accounted for: decoded and dropped, or superseded on its key.
     assert net.counted() - before_counted == len(payloads)
     assert sum(net.daemon.inputs.counters()["dropped"].values()) > before_dropped
@@ -235,9 +227,8 @@ def test_hostile_payloads_are_dropped_and_setpoints_stay_correct(net, payloads):
     # daemon goes on ticking, and a tick that starts after the burst still gives the law's setpoints.
     drained = time.time()
     assert_setpoints_correct(net, since=drained)
-    deadline = time.monotonic() + 5
-    while net.daemon.ticks <= before_ticks and time.monotonic() < deadline:
-        time.sleep(0.005)  # the tick that drained the burst counts itself after it publishes
+    # the tick that drained the burst counts itself after it publishes
+    wait_until(lambda: net.daemon.ticks > before_ticks, 5.0, 0.005)
     assert net.daemon.ticks > before_ticks and net.thread.is_alive()
 
 
@@ -255,12 +246,8 @@ def test_every_reason_is_counted(net):
     }
     for key, raw in bad.values():
         net.put(key, raw)
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline:
-        now = net.daemon.inputs.counters()["dropped"]
-        if all(now.get(r, 0) > before.get(r, 0) for r in bad):
-            break
-        time.sleep(0.01)
+    wait_until(lambda: all(net.daemon.inputs.counters()["dropped"].get(r, 0) > before.get(r, 0) for r in bad),
+               5.0, 0.01)
     now = net.daemon.inputs.counters()["dropped"]
     assert {r: now.get(r, 0) - before.get(r, 0) for r in bad} == {r: 1 for r in bad}
     assert_setpoints_correct(net, since=sent)

@@ -19,6 +19,7 @@ from guidance.contracts.scenario import load_scenario
 from guidance.daemon.command import EXIT_CLAIM_CONFLICT
 from guidance.runtime.processes import ChildProcess, start_daemon
 from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
+from tests.support.wait import expect_within
 
 SCENARIO = "paper-4.2a"
 KEYS = Keys(load_scenario(SCENARIO).prefix)
@@ -64,14 +65,6 @@ class Feeder:
         self.thread.join(timeout=2)
 
 
-def wait_until(pred, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_daemon_process_guides_then_stops_cleanly_on_a_signal(net, sig):
@@ -85,7 +78,7 @@ def test_daemon_process_guides_then_stops_cleanly_on_a_signal(net, sig):
     with Feeder(client):
         d = start_daemon(SCENARIO, connect=ep, extra=["--metrics-period", "0.5"])
         children.append(d)
-        wait_until(lambda: {1, 2, 3} <= set(setpoints) and all(sp.branch == "tracking" for sp in setpoints.values()),
+        expect_within(lambda: {1, 2, 3} <= set(setpoints) and all(sp.branch == "tracking" for sp in setpoints.values()),
                    20, "tracking setpoints from the daemon process")
         assert (KEYS.alive_guidance("all"), zenoh.SampleKind.PUT) in tokens
         assert d.wait_for_log("tick p50", 5)  # periodic metrics in its log
@@ -95,7 +88,7 @@ def test_daemon_process_guides_then_stops_cleanly_on_a_signal(net, sig):
     assert code == 0, d.log_text()
     assert took < 5
     assert "stopped cleanly" in d.log_text()
-    wait_until(lambda: (KEYS.alive_guidance("all"), zenoh.SampleKind.DELETE) in tokens, 5, "the token to go")
+    expect_within(lambda: (KEYS.alive_guidance("all"), zenoh.SampleKind.DELETE) in tokens, 5, "the token to go")
     sub.undeclare()
     lsub.undeclare()
 
