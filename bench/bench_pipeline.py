@@ -10,7 +10,7 @@ For each N, real processes on loopback, each started and stopped by its own PID
 * the stand-in (``python -m guidance sitl``) with N PX4-flavoured vehicles on free UDP ports,
   its world (target on a circle, one obstacle) on Zenoh, ``--hold-until-flying``, and
   ``--tlog``, which stamps every packet it *handles* with ``time.time()`` (in
-  ``Simulator._on_datagram``, right after its epoll loop read the datagram: the moment the
+  ``Transport._on_datagram``, right after its epoll loop read the datagram: the moment the
   simulated vehicle acts on it, which includes any wait in the stand-in's own busy loop);
 * the bridge (``python -m guidance bridge``), one process for all N vehicles, or with
   ``--bridges K`` K processes, each given a contiguous slice of the vehicles

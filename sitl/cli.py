@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from typing import TYPE_CHECKING
 
-from guidance.contracts.scenario import DEFAULT_SCENARIO, ScenarioError, SitlFault, load_scenario
+from guidance.contracts.scenario import DEFAULT_SCENARIO, SitlFault, load_scenario
 from guidance.runtime.signals import stop_on_signals
 from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
 
 if TYPE_CHECKING:
     from guidance.contracts.scenario import Scenario
-    from sitl.sim import Simulator, SitlConfig
+    from sitl.config import SitlConfig
+    from sitl.sim import Simulator
 
 log = logging.getLogger("sitl")
 
@@ -82,33 +84,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sitl)
 
 
+# Command-line flags (argparse dest) -> SitlConfig fields, divided by the flag unit per field unit.
+_CONFIG_FLAGS = {"autopilot": ("autopilot", None), "signing_key": ("signing_key", None), "host": ("host", None),
+                 "port_base": ("port_base", None), "sysid_base": ("sysid_base", None), "gcs_port": ("gcs_port", None),
+                 "speed_up": ("speed_up", None), "loss_up": ("loss_up", None), "loss_down": ("loss_down", None),
+                 "latency_ms": ("latency_s", 1000.0), "jitter_ms": ("jitter_s", 1000.0), "fault_seed": ("seed", None),
+                 "tlog": ("tlog", None)}
+
+
+def config_overrides(args: argparse.Namespace, scenario: Scenario) -> dict:
+    """The SitlConfig overrides the command line gives (None: the scenario's value); faults add up."""
+    out = {}
+    for dest, (name, scale) in _CONFIG_FLAGS.items():
+        val = getattr(args, dest)
+        out[name] = val / scale if scale is not None and val is not None else val
+    out["faults"] = list(scenario.sitl.faults) + args.silence + args.reboot + args.gps_loss
+    return out
+
+
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from sitl.sim import Simulator, SitlConfig
+    from sitl.config import SitlConfig
+    from sitl.sim import Simulator
 
     scenario = load_scenario(args.scenario, count=args.count)
-    faults = list(scenario.sitl.faults) + args.silence + args.reboot + args.gps_loss
-    cfg = SitlConfig.from_scenario(
-        scenario,
-        autopilot=args.autopilot,
-        signing_key=args.signing_key,
-        host=args.host,
-        port_base=args.port_base,
-        sysid_base=args.sysid_base,
-        gcs_port=args.gcs_port,
-        speed_up=args.speed_up,
-        loss_up=args.loss_up,
-        loss_down=args.loss_down,
-        latency_s=None if args.latency_ms is None else args.latency_ms / 1000.0,
-        jitter_s=None if args.jitter_ms is None else args.jitter_ms / 1000.0,
-        seed=args.fault_seed,
-        faults=faults,
-        tlog=args.tlog,
-    )
-    if cfg.sysid_base < 1 or cfg.sysid_base > 255:
-        raise ScenarioError(f"{scenario.path}: --sysid-base must be 1..255, got {cfg.sysid_base}")
-    for lo, hi, name in ((0.0, 1.0, "loss_up"), (0.0, 1.0, "loss_down")):
-        if not lo <= getattr(cfg, name) <= hi:
-            raise ScenarioError(f"{scenario.path}: --{name.replace('_', '-')} must be in [0, 1]")
+    cfg = SitlConfig.from_scenario(scenario, **config_overrides(args, scenario))
     sim = Simulator(cfg)
     sim.open()
     try:
@@ -120,8 +119,6 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace, scenario: Scenario, cfg: SitlConfig, sim: Simulator) -> int:
     """Publish the world (unless --no-world), print the ready line, run until stopped."""
-    from sitl.sim import print_flush
-
     world = None
     session = None
     try:
@@ -159,3 +156,9 @@ def _pid() -> int:
     import os
 
     return os.getpid()
+
+
+def print_flush(text: str) -> None:
+    """One line on stdout, flushed at once (the tests and ``up`` read it as it comes)."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()

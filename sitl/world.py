@@ -106,7 +106,7 @@ class World:
         self._pub_world = session.declare_publisher(self.keys.world, encoding=enc(wire.WorldStatus))
         self._sub = None
         if hold_until_flying:
-            # A callback that only stores the latest phase: never stalls the session (zenoh-facts.md).
+            # A callback that only stores the latest phase: never stalls the session (docs/zenoh.md, traps).
             self._sub = session.declare_subscriber(self.keys.status("*"), self._on_status)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()

@@ -11,7 +11,7 @@ is the one format ``simulate`` writes (``guidance.runlog``), so ``plot``, ``summ
 ``replay`` and ``check`` read it alike.
 
 Threads: Zenoh callbacks run on the session's receive thread, and a slow callback stalls
-every key of the session (``zenoh-facts.md``). So the callback only stamps the sample and
+every key of the session (docs/zenoh.md, traps). So the callback only stamps the sample and
 appends it to a deque (atomic under the GIL); a writer thread drains the deque, decodes
 ``t`` and writes the log. The writer finishes the chunk in progress and flushes the file
 every ``flush_s`` (default 1 s): a crash loses at most that interval, and the reader

@@ -30,7 +30,7 @@ class Trajectory(Protocol):
 
 @dataclass(frozen=True)
 class PaperRoute:
-    """q_tar = (-cos t, sin t) for t <= pi/2, then (v_x (t - pi/2), 1) + ...: guidance-law.md."""
+    """q_tar = (-cos t, sin t) for t <= pi/2, then (v_x (t - pi/2), 1) + ...: docs/guidance-law.md."""
 
     final_velocity: tuple[float, float] = (1.2, 0.0)
 

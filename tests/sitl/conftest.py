@@ -2,7 +2,7 @@
 
 The in-process stand-in is the real Simulator on real loopback UDP sockets, run in a thread
 of the test process, so a test can read its counters; the MAVSDK, MAVProxy and CLI tests
-run it as a subprocess through ``sitl.testing``.
+run it as a subprocess through ``tests.support.sitl``.
 """
 
 from __future__ import annotations
@@ -19,8 +19,9 @@ import pytest
 from pymavlink import mavutil
 
 from guidance.contracts.scenario import load_scenario
-from sitl.sim import Simulator, SitlConfig
-from tests.support.sitl import free_udp_base
+from guidance.runtime.ports import free_udp_base
+from sitl.config import SitlConfig
+from sitl.sim import Simulator
 
 SCENARIO_TOML = """
 [scenario]

@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from guidance.contracts.mavcodec import parse
 from sitl.fleet import SP_POS
-from sitl.sim import MAX_DATAGRAM
+from sitl.transport import MAX_DATAGRAM
 from tests.sitl.conftest import running_sim
 
 

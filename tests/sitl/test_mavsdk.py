@@ -12,6 +12,7 @@ from mavsdk.plugins.telemetry import FlightMode, Telemetry
 
 from tests.sitl.conftest import write_scenario
 from tests.support.sitl import sitl_process
+from tests.support.wait import wait_until
 
 # Vehicles 2 and 4 (UAV ids) are ArduPilot Copter, the rest PX4.
 MIXED = """
@@ -28,29 +29,20 @@ VEL = (1.5, -1.0)  # m/s north, east
 FLY_S = 2.0
 
 
-def _until(pred, timeout: float, step: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
-
-
 def _fly(system, flavour: str, report: dict) -> None:
     """The whole mission for one vehicle; records what it saw in ``report``."""
     action, offboard, tel = Action(system), Offboard(system), Telemetry(system)
-    assert _until(lambda: tel.health().is_global_position_ok and tel.health().is_home_position_ok, 10)
+    assert wait_until(lambda: tel.health().is_global_position_ok and tel.health().is_home_position_ok, 10)
     action.set_takeoff_altitude(ALT)
     action.arm()
-    assert _until(tel.armed, 5), "not armed"
+    assert wait_until(tel.armed, 5), "not armed"
     action.takeoff()
-    assert _until(lambda: tel.position().relative_altitude_m > ALT - 0.2, 15), "no takeoff"
+    assert wait_until(lambda: tel.position().relative_altitude_m > ALT - 0.2, 15), "no takeoff"
     report["alt"] = tel.position().relative_altitude_m
     offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
     time.sleep(0.5)  # stream setpoints before the switch, as PX4 wants
     offboard.start()
-    assert _until(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 5), f"mode {tel.flight_mode()}"
+    assert wait_until(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 5), f"mode {tel.flight_mode()}"
     p0 = tel.position_velocity_ned().position
     offboard.set_velocity_ned(VelocityNedYaw(VEL[0], VEL[1], 0.0, 0.0))
     time.sleep(FLY_S)
@@ -59,10 +51,10 @@ def _fly(system, flavour: str, report: dict) -> None:
                        pv.position.down_m - p0.down_m)
     report["vel"] = (pv.velocity.north_m_s, pv.velocity.east_m_s)
     offboard.stop()
-    assert _until(lambda: tel.flight_mode() != FlightMode.OFFBOARD, 5)
+    assert wait_until(lambda: tel.flight_mode() != FlightMode.OFFBOARD, 5)
     report["after_stop"] = tel.flight_mode()
     action.land()
-    assert _until(lambda: not tel.armed(), 20), "did not land and disarm"
+    assert wait_until(lambda: not tel.armed(), 20), "did not land and disarm"
     report["landed_alt"] = tel.position().relative_altitude_m
     report["flavour"] = flavour
 
@@ -75,13 +67,13 @@ def test_mavsdk_flies_five_px4_and_ardupilot_vehicles_with_one_instance(tmp_path
         try:
             for i in range(5):
                 mav.add_any_connection(sitl.url(i))
-            assert _until(lambda: mav.system_count() == 5, 10), f"{mav.system_count()} systems"
+            assert wait_until(lambda: mav.system_count() == 5, 10), f"{mav.system_count()} systems"
             systems = {s.get_system_id(): s for s in mav.get_systems()}
             assert sorted(systems) == [1, 2, 3, 4, 5]
             flavours = {1: "px4", 2: "ardupilot", 3: "px4", 4: "ardupilot", 5: "px4"}
             want = {sid: ("PX4" if fl == "px4" else "ARDUPILOT") for sid, fl in flavours.items()}
             # MAVSDK settles the autopilot type shortly after discovery (AUTOPILOT_VERSION)
-            assert _until(lambda: all(systems[sid].autopilot_type().name == want[sid] for sid in systems), 5), \
+            assert wait_until(lambda: all(systems[sid].autopilot_type().name == want[sid] for sid in systems), 5), \
                 {sid: s.autopilot_type().name for sid, s in systems.items()}
             reports: dict[int, dict] = {sid: {} for sid in systems}
             errors: list[BaseException] = []

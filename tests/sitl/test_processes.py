@@ -17,10 +17,12 @@ import zenoh
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import load_scenario
+from guidance.runtime.ports import free_udp_base
 from guidance.runtime.zenoh_session import build_config, free_tcp_port, router_config
 from sitl.world import World
 from tests.sitl.conftest import Client, write_scenario
-from tests.support.sitl import free_udp_base, sitl_process
+from tests.support.sitl import sitl_process
+from tests.support.wait import wait_until
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 
@@ -120,9 +122,7 @@ def test_sitl_process_starts_serves_and_stops_cleanly(tmp_path):
                 assert c.heartbeat() is not None
             finally:
                 c.close()
-            end = time.monotonic() + 5
-            while time.monotonic() < end and len(got["world"]) < 10:
-                time.sleep(0.05)
+            wait_until(lambda: len(got["world"]) >= 10, 5)
             os.kill(pid, signal.SIGINT)
             assert sitl.proc.wait(10) == 0
         sub.undeclare()
@@ -158,9 +158,7 @@ def test_world_holds_until_every_uav_flies_then_runs_and_ends(tmp_path):
             assert world.scenario_time() == (0.0, False)  # UAV 2 is not flying yet
             statuses[2].put(b"{not json")  # dropped, not fatal
             statuses[2].put(wire.encode(wire.VehicleStatus(t=time.time(), id=2, phase="flying")))
-            end = time.monotonic() + 2
-            while time.monotonic() < end and not world.scenario_time()[1]:
-                time.sleep(0.02)
+            wait_until(lambda: world.scenario_time()[1], 2, 0.02)
             st, running = world.scenario_time()
             assert running and 0 < st < 1.0
             time.sleep(1.2)  # 4.8 scenario seconds at speed-up 4: past duration_s = 4

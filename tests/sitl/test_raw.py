@@ -10,9 +10,9 @@ from pymavlink import mavutil
 
 from guidance.contracts.frames import GeoOrigin, geodetic_to_swarm
 from guidance.contracts.scenario import load_scenario
-from sitl.sim import sysid_for
+from guidance.runtime.ports import free_udp_base
+from sitl.config import sysid_for
 from tests.sitl.conftest import PX4_HOLD, PX4_OFFBOARD, Client, fly_up, running_sim
-from tests.support.sitl import free_udp_base
 
 KEY = bytes(range(32))
 

@@ -1,0 +1,393 @@
+"""The stand-in's links: UDP sockets, one epoll, per-link datagram buffers, link faults, signing, the tlog.
+
+What goes in is handed to a ``Receiver`` (the protocol); what comes out is framed here.
+See docs/sitl.md (datagrams, receiving, ports, faults).
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import random
+import select
+import socket
+import struct
+import time
+from pathlib import Path
+from typing import Iterable, Protocol
+
+from guidance.contracts.mavcodec import (
+    CRC_BYTES,
+    MsgType,
+    Packet,
+    Signer,
+    crc16,
+    frame,
+    msg_type,
+    parse,
+    verify_signature,
+)
+from sitl.config import SitlConfig
+
+__all__ = ["MAX_DATAGRAM", "Receiver", "Transport", "Tlog"]
+
+log = logging.getLogger("sitl")
+
+MAX_DATAGRAM = 1400  # bytes of packets bundled into one UDP datagram (below an Ethernet MTU)
+_HDR = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after the start byte: len incompat compat seq sysid compid msgid
+_SPT_EXTRA = msg_type(84).extra_byte
+# Messages that need a valid signature when signing is on (the rest may be unsigned).
+SIGNED_ONLY = frozenset({76, 75, 84, 11, 23, 66})
+
+
+class Receiver(Protocol):
+    """What the transport hands received packets to."""
+
+    def on_setpoint(self, i: int, payload: bytes) -> None:
+        """A SET_POSITION_TARGET_LOCAL_NED payload for vehicle i (the fast path: no Packet built)."""
+
+    def on_packet(self, i: int, link: int, pkt: Packet) -> None:
+        """Any other verified packet for vehicle i on link 0 (API) or 1 (GCS)."""
+
+
+class Tlog:
+    """A .tlog: each record is an 8-byte big-endian microsecond Unix time and one packet."""
+
+    _stamp = struct.Struct(">Q")
+
+    def __init__(self, path: str) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(path, "wb", buffering=1 << 20)
+
+    def write(self, packet: bytes) -> None:
+        self._f.write(self._stamp.pack(int(time.time() * 1e6)) + packet)
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class Transport:
+    """Every vehicle's sockets and the link emulation between them and the protocol.
+
+    ``open()`` binds, ``receive(events)`` reads what ``poll()`` reported, ``emit``/``emit_many``
+    queue packets, ``flush()`` sends the datagrams filled so far, ``close()`` on every path.
+    ``silent[i]`` (written by the faults) drops vehicle i's traffic both ways.
+    """
+
+    def __init__(self, cfg: SitlConfig, sysids: list[int], stats: dict[str, int]) -> None:
+        self.cfg = cfg
+        n = self.n = cfg.count
+        self.sysids = sysids
+        self.stats = stats
+        self.receiver: Receiver | None = None
+        self.silent = [False] * n
+        self.rng = random.Random(cfg.seed)
+        self._delayed: list = []  # heap of (due wall, n, item)
+        self._delay_seq = 0
+        self._last_due: dict = {}
+        self._sig_streams: dict = {}
+        self.tlog = Tlog(cfg.tlog) if cfg.tlog else None
+        self.sel: select.epoll | None = None
+        self.socks: list[socket.socket] = []
+        self.api_sock: list[socket.socket] = []
+        self.gcs_sock: list[socket.socket | None] = []
+        self.api_dest: list[tuple[str, int]] = []
+        self.gcs_dest: tuple[str, int] | None = None
+        self.seq = [[0] * n, [0] * n]  # per link (0 API, 1 GCS)
+        self.signers: list[list[Signer | None]] = [[None] * n, [None] * n]
+        self._plain = False
+        self._fast_rx = False
+        # Outgoing datagrams being filled this loop iteration: per link, per vehicle; sent by
+        # flush() at the end of the tick and after each batch of received packets.
+        self._obuf: list[list[bytearray]] = [[bytearray() for _ in range(n)], [bytearray() for _ in range(n)]]
+        self._odirty: list[int] = []  # link * n + i of each non-empty buffer, in order
+        self._ocount = [[0] * n, [0] * n]  # packets in each buffer
+
+    # ------------------------------------------------------------------ sockets
+    def open(self) -> None:
+        """Bind every vehicle's sockets (API, and GCS where its system id is unique) and register them."""
+        cfg = self.cfg
+        bind_host = "127.0.0.1" if cfg.host.startswith("127.") or cfg.host == "localhost" else "0.0.0.0"
+        # epoll straight, not selectors: one wake-up can report hundreds of sockets and the
+        # selectors wrapper costs a few microseconds per ready socket.
+        self.sel = select.epoll()
+        self._fds: dict[int, tuple[socket.socket, tuple[int, int]]] = {}
+        gcs_ok = set()
+        if cfg.gcs_port:
+            seen = set()
+            for i, s in enumerate(self.sysids):
+                if s not in seen:
+                    seen.add(s)
+                    gcs_ok.add(i)
+            if len(gcs_ok) < self.n:
+                log.warning("%d vehicles but only %d distinct system ids: vehicles past index %d get no GCS link",
+                            self.n, len(gcs_ok), max(gcs_ok))
+            self.gcs_dest = (cfg.host, cfg.gcs_port)
+        try:
+            for i in range(self.n):
+                s = self._udp(bind_host)
+                self.api_sock.append(s)
+                self.api_dest.append((cfg.host, cfg.port_base + i))
+                self._fds[s.fileno()] = (s, (i, 0))
+                g = None
+                if i in gcs_ok:
+                    g = self._udp(bind_host)
+                    self._fds[g.fileno()] = (g, (i, 1))
+                self.gcs_sock.append(g)
+                if cfg.signing_key:
+                    self.signers[0][i] = Signer(cfg.signing_key, 0)
+                    self.signers[1][i] = Signer(cfg.signing_key, 1)
+        except OSError:
+            self.close()
+            raise
+        for fd in self._fds:
+            self.sel.register(fd, select.EPOLLIN)
+        self._plain = not (cfg.gcs_port or cfg.signing_key or cfg.tlog or cfg.loss_up or cfg.latency_s or cfg.jitter_s)
+        self._fast_rx = not (cfg.signing_key or cfg.tlog or cfg.loss_down or cfg.latency_s or cfg.jitter_s)
+
+    def _udp(self, host: str) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.socks.append(s)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
+        s.bind((host, 0))
+        s.setblocking(False)
+        return s
+
+    def local_ports(self) -> list[int]:
+        """The local UDP port of each vehicle's API socket."""
+        return [s.getsockname()[1] for s in self.api_sock]
+
+    def close(self) -> None:
+        """Close epoll, every socket and the tlog (flushing it); safe to call twice."""
+        if self.sel is not None:
+            self.sel.close()
+            self.sel = None
+        for s in self.socks:
+            s.close()
+        self.socks.clear()
+        if self.tlog:
+            self.tlog.close()
+            self.tlog = None
+
+    def reset_links(self, idx: Iterable[int]) -> None:
+        """Restart the sequence numbers of vehicles idx on both links (a reboot)."""
+        for i in idx:
+            self.seq[0][i] = 0
+            self.seq[1][i] = 0
+
+    # ------------------------------------------------------------------ waiting
+    def poll(self, now: float, until: float) -> list[tuple[int, int]]:
+        """The ready sockets, waiting from ``now`` until ``until`` or the next delayed packet (monotonic s)."""
+        timeout = until - now
+        if self._delayed:
+            timeout = min(timeout, self._delayed[0][0] - now)
+        return self.sel.poll(max(timeout, 0.0))
+
+    # ------------------------------------------------------------------ sending
+    # Everything a vehicle sends on a link within one loop iteration (a tick's telemetry, the
+    # replies to a batch of received packets) goes out as one datagram of whole MAVLink
+    # packets, as PX4 does over UDP. _queue() adds a framed packet; flush() sends.
+    def emit(self, i: int, mt: MsgType, payload: bytes, link: int = -1) -> None:
+        """Send one message from vehicle i on its links (or one link), through the link faults."""
+        if self.silent[i]:
+            return
+        if self._plain and link <= 0:  # the hot path: API link only, no faults, no signing, no log
+            seqs = self.seq[0]
+            s = seqs[i]
+            seqs[i] = (s + 1) & 0xFF
+            self._queue(0, i, frame(mt, payload, s, self.sysids[i], 1))
+            return
+        sysid = self.sysids[i]
+        cfg = self.cfg
+        for ln in ((0, 1) if link < 0 else (link,)):
+            sock = self.api_sock[i] if ln == 0 else self.gcs_sock[i]
+            if sock is None:
+                continue
+            seqs = self.seq[ln]
+            pkt = frame(mt, payload, seqs[i], sysid, 1, self.signers[ln][i])
+            seqs[i] = (seqs[i] + 1) & 0xFF
+            if self.tlog:
+                self.tlog.write(pkt)
+            if cfg.loss_up and self.rng.random() < cfg.loss_up:
+                self.stats["tx_dropped"] += 1
+                continue
+            self._queue(ln, i, pkt)
+
+    def emit_many(self, mt: MsgType, ii: list[int], payloads: Iterable[bytes]) -> None:
+        """One message of type mt from each vehicle ii[k] with payload payloads[k], on every link."""
+        if not self._plain:
+            emit = self.emit
+            for i, pl in zip(ii, payloads):
+                emit(i, mt, pl)
+            return
+        hdr = _HDR.pack
+        plen, lo, hi, extra = mt.layout.size, mt.id & 0xFFFF, mt.id >> 16, mt.extra_byte
+        limit = MAX_DATAGRAM - 12 - plen
+        silent, seqs, sysids = self.silent, self.seq[0], self.sysids
+        bufs, counts, dirty = self._obuf[0], self._ocount[0], self._odirty
+        crc, crc_bytes = crc16, CRC_BYTES
+        for i, pl in zip(ii, payloads):
+            if silent[i]:
+                continue
+            s = seqs[i]
+            seqs[i] = (s + 1) & 0xFF
+            body = hdr(plen, 0, 0, s, sysids[i], 1, lo, hi) + pl
+            buf = bufs[i]
+            if not buf:
+                dirty.append(i)
+            elif len(buf) > limit:
+                self._send_buf(0, i)
+            buf += b"\xfd"
+            buf += body
+            buf += crc_bytes[crc(extra, crc(body))]
+            counts[i] += 1
+
+    def _queue(self, link: int, i: int, pkt: bytes) -> None:
+        buf = self._obuf[link][i]
+        if not buf:
+            self._odirty.append(link * self.n + i)
+        elif len(buf) + len(pkt) > MAX_DATAGRAM:
+            self._send_buf(link, i)  # still listed in _odirty, for what comes next
+        buf += pkt
+        self._ocount[link][i] += 1
+
+    def _send_buf(self, link: int, i: int) -> None:
+        buf = self._obuf[link][i]
+        count = self._ocount[link][i]
+        self._ocount[link][i] = 0
+        data = bytes(buf)
+        buf.clear()
+        sock, dest = (self.api_sock[i], self.api_dest[i]) if link == 0 else (self.gcs_sock[i], self.gcs_dest)
+        if self.cfg.latency_s or self.cfg.jitter_s:
+            self._delay(("tx", sock, data, dest, count), sock)
+        else:
+            self._sendto(sock, data, dest, count)
+
+    def flush(self) -> None:
+        """Send every datagram filled so far."""
+        dirty = self._odirty
+        if not dirty:
+            return
+        self._odirty = []
+        if not self._plain:
+            n = self.n
+            for k in dirty:
+                link, i = divmod(k, n)
+                if self._obuf[link][i]:
+                    self._send_buf(link, i)
+            return
+        bufs, counts, socks, dests = self._obuf[0], self._ocount[0], self.api_sock, self.api_dest
+        sent = failed = 0
+        for i in dirty:
+            buf = bufs[i]
+            if not buf:
+                continue
+            c = counts[i]
+            counts[i] = 0
+            try:
+                socks[i].sendto(buf, dests[i])
+                sent += c
+            except OSError:
+                failed += c
+            buf.clear()
+        self.stats["tx"] += sent
+        if failed:
+            self.stats["send_errors"] += failed
+
+    def _sendto(self, sock: socket.socket, pkt: bytes, dest, count: int = 1) -> None:
+        try:
+            sock.sendto(pkt, dest)
+            self.stats["tx"] += count
+        except OSError:
+            self.stats["send_errors"] += count
+
+    # ------------------------------------------------------------------ added latency (wall clock)
+    def _delay(self, item: tuple, key) -> None:
+        cfg = self.cfg
+        now = time.monotonic()
+        due = now + cfg.latency_s + (self.rng.uniform(0, cfg.jitter_s) if cfg.jitter_s else 0.0)
+        due = max(due, self._last_due.get(key, 0.0))  # jitter never reorders a link
+        self._last_due[key] = due
+        self._delay_seq += 1
+        heapq.heappush(self._delayed, (due, self._delay_seq, item))
+
+    def flush_delayed(self) -> None:
+        """Send and deliver the delayed datagrams that are due by now (wall clock)."""
+        q = self._delayed
+        if not q:
+            return
+        now = time.monotonic()
+        while q and q[0][0] <= now:
+            _, _, item = heapq.heappop(q)
+            if item[0] == "tx":
+                self._sendto(item[1], item[2], item[3], item[4])
+            else:
+                _, i, link, data = item
+                if not self.silent[i]:
+                    self._on_datagram(i, link, data)
+
+    # ------------------------------------------------------------------ receiving
+    def receive(self, events: list[tuple[int, int]]) -> None:
+        """Read the sockets epoll reported ready, one datagram each, and hand them to the receiver.
+
+        epoll is level-triggered, so the next poll reports a socket again while more are
+        queued: bounded (one busy socket cannot starve the tick), and no failing recv is spent
+        on finding a queue empty.
+        """
+        fds, silent, stats = self._fds, self.silent, self.stats
+        fast = self._fast_rx
+        setpoint, crc = self.receiver.on_setpoint, crc16
+        for fd, _ in events:
+            sock, (i, link) = fds[fd]
+            try:
+                buf = sock.recv(2048)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:  # ICMP port unreachable reported on the socket, and the like
+                stats["send_errors"] += 1
+                continue
+            if silent[i]:
+                stats["rx_dropped"] += 1
+                continue
+            if fast:
+                # The common case, a datagram holding one unsigned SET_POSITION_TARGET_LOCAL_NED,
+                # without building a Packet (parse() takes every other case, with the same checks).
+                n = len(buf)
+                if (n >= 12 and buf[0] == 0xFD and buf[7] == 84 and n == buf[1] + 12 and not buf[2] and not buf[8]
+                        and not buf[9] and crc(_SPT_EXTRA, crc(buf[1:n - 2])) == buf[n - 2] | (buf[n - 1] << 8)):
+                    stats["rx"] += 1
+                    setpoint(i, buf[10:n - 2])
+                else:
+                    self._on_datagram(i, link, buf)
+                continue
+            cfg = self.cfg
+            if cfg.loss_down and self.rng.random() < cfg.loss_down:
+                stats["rx_dropped"] += 1
+                continue
+            if cfg.latency_s or cfg.jitter_s:
+                self._delay(("rx", i, link, buf), (i, link))
+                continue
+            self._on_datagram(i, link, buf)
+
+    def _on_datagram(self, i: int, link: int, buf: bytes) -> None:
+        key = self.cfg.signing_key
+        receiver = self.receiver
+        for pkt in parse(buf):
+            self.stats["rx"] += 1
+            if self.tlog:
+                self.tlog.write(pkt.raw)
+            if key is not None:
+                if pkt.signed:
+                    ok, link_id, ts = verify_signature(pkt, key)
+                    stream = (link, pkt.sysid, pkt.compid, link_id)
+                    if not ok or ts <= self._sig_streams.get((i,) + stream, -1):
+                        self.stats["bad_signature"] += 1
+                        continue
+                    self._sig_streams[(i,) + stream] = ts
+                elif pkt.msgid in SIGNED_ONLY:
+                    self.stats["unsigned_rejected"] += 1
+                    continue
+            if pkt.msgid == 84:
+                receiver.on_setpoint(i, pkt.payload)
+            else:
+                receiver.on_packet(i, link, pkt)
