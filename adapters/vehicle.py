@@ -152,6 +152,10 @@ class VehicleBridge:
             if now - self.started > self.cfg.connect_timeout_s:
                 self.lc.to("error", self.lc.detail)
                 self.done = True
+            return
+        # The first phase is announced too: the next tick may already leave it (a heartbeat
+        # waiting in the socket), and a status is sent on every change.
+        self.publish_status()
 
     def _restart(self, reason: str) -> None:
         self.restarts += 1

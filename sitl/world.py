@@ -1,26 +1,8 @@
 """The world: the scenario's target and obstacles, moving, published over Zenoh.
 
-:class:`World` publishes, at ``rate_hz`` (default ``[rates].world_hz``)::
-
-    {prefix}/target          wire.Target         position, velocity, scenario time st
-    {prefix}/obstacle/{name} wire.ObstacleState  per obstacle, with its radius
-    {prefix}/world           wire.WorldStatus    st, running, duration_s
-
-each put with ``encoding=wire.encoding_of(Type)`` and ``t`` = wall clock (Unix s).
-
-The scenario clock ``st`` runs from 0 to ``duration_s``; after that the world keeps
-publishing the final state with ``running=False``. With ``hold_until_flying`` it stays at
-``st = 0`` (``running=False``) until every UAV id's ``{prefix}/status/{id}``
-(wire.VehicleStatus, from the bridge) has reported ``phase == "flying"``; then the clock
-starts and is never held again.
-
-Motion comes from :func:`guidance.motion.build_trajectory` of the scenario's sections, or
-from Trajectory objects passed in (replayed tracks take the same path)::
-
-    World(scenario, session, target=Sampled(t, pos, vel), obstacles={"obstacle": track})
-
-Use it in-process (``start()`` runs a thread, ``stop()`` joins it, ``publish(st)`` sends
-one round) or through ``swarm-guidance sitl`` (on by default, ``--no-world`` off).
+:class:`World` puts ``target``, ``obstacle/{name}`` and ``world`` (the scenario clock) at
+``[rates].world_hz``, optionally holding the clock at 0 until every UAV flies; motion from
+the scenario or from trajectories passed in. See docs/sitl.md (The world).
 """
 
 from __future__ import annotations

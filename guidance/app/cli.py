@@ -71,12 +71,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(command).parse_args([*flags, *rest])
     setup_logging(args.verbose, args.quiet)
     from guidance.contracts.scenario import ScenarioError
+    from guidance.runtime.zenoh_session import EXIT_ZENOH, SessionError
 
     try:
         return int(args.func(args) or 0)
     except ScenarioError as exc:
         print(f"swarm-guidance {args.command}: {exc}", file=sys.stderr)
         return 2
+    except SessionError as exc:
+        print(f"swarm-guidance {args.command}: {exc}", file=sys.stderr)
+        return EXIT_ZENOH
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

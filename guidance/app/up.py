@@ -1,22 +1,10 @@
 """``swarm-guidance up [SCENARIO]``: the whole stack, locally, under one supervisor.
 
-The parts run as separate processes, as a user would deploy them, and form one Zenoh
-network on loopback: the supervisor opens a Zenoh router in its own process on a free
-port, and every part connects to it as a client. Started in this order:
-
-1. ``record``  every sample of ``{prefix}/**`` to the run log;
-2. ``sitl``    the stand-in vehicles (UDP ports chosen free) and the world, which holds
-               the target and obstacles at their t = 0 states until every UAV flies;
-3. ``daemon``  the guidance law at ``rates.guidance_hz``;
-4. ``bridge``  one MAVLink link per vehicle: take off, enter OFFBOARD/GUIDED, fly.
-
-While it runs, a live status shows the scenario clock, vehicles per lifecycle phase,
-minimum separation and obstacle clearance so far, mean distance to the target and the
-daemon's tick time. When the scenario ends (or on Ctrl-C, or when a part dies) the parts
-stop in order: the bridge first (its controlled stop lands the vehicles), then the
-daemon, the stand-in and the recorder. Then the run log is summarised and plotted like a
-``simulate`` run. Exit status: 0 passed (or no criteria), 1 criteria failed, 3 a part
-crashed or the stack never came up.
+A Zenoh router in this process on a free port; then ``record``, ``sitl`` (and the world),
+``daemon`` and ``bridge`` as child processes, clients of it; a live view; on the end, a
+signal or a dead part, a stop in order (the bridge first: it lands the vehicles), then
+the summary and plot of the run log. Exit status: 0 passed (or no criteria), 1 criteria
+failed, 3 a part crashed or the stack never came up. See README.md (Commands).
 """
 
 from __future__ import annotations

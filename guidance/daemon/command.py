@@ -7,20 +7,17 @@ import logging
 import math
 import sys
 
-import zenoh
-
 from guidance.contracts.scenario import load_scenario
 from guidance.daemon.service import GuidanceDaemon
 from guidance.daemon.shards import ClaimConflict, parse_uav_spec
 from guidance.runtime.signals import stop_on_signals
-from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
+from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
-__all__ = ["register", "add_daemon_arguments", "run_daemon", "EXIT_CLAIM_CONFLICT", "EXIT_ZENOH"]
+__all__ = ["register", "add_daemon_arguments", "run_daemon", "EXIT_CLAIM_CONFLICT"]
 
 log = logging.getLogger("guidance.daemon")
 
 EXIT_CLAIM_CONFLICT = 3
-EXIT_ZENOH = 4
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -64,11 +61,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         print(f"swarm-guidance daemon: --rate {args.rate}: expected a positive rate", file=sys.stderr)
         return 2
     with stop_on_signals(log) as stop:
-        try:
-            session = zenoh.open(config_from_args(args, scenario))
-        except zenoh.ZError as exc:
-            print(f"swarm-guidance daemon: cannot open the Zenoh session: {exc}", file=sys.stderr)
-            return EXIT_ZENOH
+        session = open_session(config_from_args(args, scenario))
         try:
             daemon = GuidanceDaemon(scenario, session, uav_ids=uav_ids, shard=args.shard, publish=publish,
                                     rate_hz=args.rate, metrics_period_s=args.metrics_period,

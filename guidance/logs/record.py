@@ -1,22 +1,8 @@
 """``swarm-guidance record``: every Zenoh sample under a prefix, into an MCAP run log.
 
-``swarm-guidance record [SCENARIO] --out PATH [--duration S] [--flush-s S] [--prefix P]``
-
-What is recorded: every sample put on ``{prefix}/**`` (key, payload bytes exactly as
-received, receive time on this host's wall clock in Unix seconds, the sender's time from
-the payload's ``t`` when the payload is one of our JSON payloads, and the Zenoh
-encoding), and every liveliness token change under ``{prefix}/alive/**`` (as an empty
-payload with encoding ``zenoh/liveliness;put`` or ``zenoh/liveliness;delete``). The log
-is the one format ``simulate`` writes (``guidance.runlog``), so ``plot``, ``summary``,
-``replay`` and ``check`` read it alike.
-
-Threads: Zenoh callbacks run on the session's receive thread, and a slow callback stalls
-every key of the session (docs/zenoh.md, traps). So the callback only stamps the sample and
-appends it to a deque (atomic under the GIL); a writer thread drains the deque, decodes
-``t`` and writes the log. The writer finishes the chunk in progress and flushes the file
-every ``flush_s`` (default 1 s): a crash loses at most that interval, and the reader
-tolerates the cut tail. SIGINT and SIGTERM stop the subscription, let the writer drain
-what was received, and close the log with its index.
+The Zenoh callback only stamps and queues a sample (a slow callback stalls the session);
+a writer thread writes and flushes every ``flush_s``, and a signal drains the queue and
+closes the log with its index. What is recorded is in docs/run-log.md.
 """
 
 from __future__ import annotations
@@ -36,7 +22,7 @@ import zenoh
 from guidance.contracts.keys import Keys
 from guidance.logs.runlog import RunLogWriter
 from guidance.runtime.signals import stop_on_signals
-from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
+from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
 __all__ = ["Recorder", "register", "cmd_record", "LIVELINESS_PUT", "LIVELINESS_DELETE", "sender_time"]
 
@@ -44,7 +30,6 @@ log = logging.getLogger("guidance.record")
 
 LIVELINESS_PUT = "zenoh/liveliness;put"
 LIVELINESS_DELETE = "zenoh/liveliness;delete"
-EXIT_ZENOH = 4
 
 
 class _Stamp(msgspec.Struct):
@@ -197,11 +182,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                     scenario_toml=Path(scenario.path).read_text() if scenario.path else "")
 
     with stop_on_signals(log) as stop:
-        try:
-            session = zenoh.open(config_from_args(args, scenario))
-        except zenoh.ZError as exc:
-            print(f"swarm-guidance record: cannot open the Zenoh session: {exc}", file=sys.stderr)
-            return EXIT_ZENOH
+        session = open_session(config_from_args(args, scenario))
         try:
             try:
                 writer = RunLogWriter(out, prefix, meta, flush_s=args.flush_s)

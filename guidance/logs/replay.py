@@ -1,21 +1,8 @@
 """``swarm-guidance replay LOG``: republish a run log's samples on their keys, in time.
 
-``swarm-guidance replay LOG [--speed X] [--from S] [--to S] [--only KEYS] [--prefix P]``
-
-Timing: sample i is put at ``start + (log_time_i - first) / speed``, where ``first`` is
-the log time of the first sample replayed, scheduled from one monotonic start (no drift:
-a late put does not delay the ones after it). ``--from``/``--to`` are seconds from the
-log's first sample (for a ``simulate`` log, the scenario clock). ``--only`` takes
-comma-separated key expressions relative to the prefix, matched with Zenoh's own
-wildcard rules (``*`` one chunk, ``**`` any number): ``target,obstacle/*`` replays the
-world only (so a live or simulated swarm chases a recorded target), ``state/*`` only the
-UAV states (into a fresh daemon). ``--prefix P`` puts the samples under another prefix.
-
-Payloads go out byte for byte as recorded, with their recorded Zenoh encoding, with
-congestion control BLOCK (DROP, Zenoh's default, loses samples silently). ``--restamp``
-instead sets each JSON payload's ``t`` to the wall clock at the put, for consumers that
-judge age by the sender's time. Liveliness changes in a recorded log are not replayed.
-Everything ends: the plan is finite, every wait is bounded by the next due time.
+Drift-free schedule from one monotonic start, selection by time and key expression,
+payloads byte for byte with their encoding and congestion control BLOCK; every wait is
+bounded. Options and timing rules are in docs/run-log.md.
 """
 
 from __future__ import annotations
@@ -35,13 +22,12 @@ import zenoh
 from guidance.contracts.keys import Keys
 from guidance.logs.runlog import LogSample, RunLog, RunLogError, read_run_log
 from guidance.runtime.signals import stop_on_signals
-from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
+from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
 __all__ = ["ReplayItem", "plan_replay", "replay", "ReplayStats", "register", "cmd_replay", "parse_only"]
 
 log = logging.getLogger("guidance.replay")
 
-EXIT_ZENOH = 4
 
 
 @dataclass(frozen=True)
@@ -218,11 +204,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"{name}: {args.run_log}: nothing to replay (no sample matches the selection)", file=sys.stderr)
         return 1
     with stop_on_signals(log) as stop:
-        try:
-            session = zenoh.open(config_from_args(args))
-        except zenoh.ZError as exc:
-            print(f"{name}: cannot open the Zenoh session: {exc}", file=sys.stderr)
-            return EXIT_ZENOH
+        session = open_session(config_from_args(args))
         try:
             span = items[-1].at_s / args.speed
             log.info("replaying %d samples over %.2f s (speed %g)", len(items), span, args.speed)

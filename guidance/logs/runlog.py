@@ -1,21 +1,8 @@
 """Run logs: one MCAP file per run, written by ``simulate`` and ``record`` alike.
 
-Why MCAP: it is the robotics log container that Foxglove opens directly, it is indexed
-and compressed (zstd, per chunk), and it stores each message with its channel (here:
-the Zenoh key), a log time and a publish time. Every message is the Zenoh payload
-exactly as it was (or would be) on the wire; JSON payloads of ours get a JSON-schema
-channel from ``guidance.wire`` so Foxglove shows typed fields. Layout:
-
-- one channel per Zenoh key (topic = key); ``message_encoding`` "json" for JSON payloads,
-  otherwise the Zenoh encoding string as it was received;
-- ``log_time``: when the sample was taken (simulate: scenario time from 0; record: the
-  receiver's wall clock, Unix ns); ``publish_time``: the sender's ``t`` where known;
-- metadata ``swarm-guidance``: source (simulate / record), scenario name and path,
-  prefix, and the scenario file's text, so a log is self-describing.
-
-Writers flush (finish the chunk in progress and flush the file) every ``flush_s``, so a
-crash loses at most that interval. The reader tolerates a truncated tail: it yields what
-is complete and reports the truncation. See ``docs/run-log.md``.
+One channel per Zenoh key with the payload as on the wire, log and publish times, and the
+scenario in the metadata; writers flush every ``flush_s`` and the reader tolerates a cut
+tail. The layout is in docs/run-log.md.
 """
 
 from __future__ import annotations

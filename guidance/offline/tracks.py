@@ -1,33 +1,10 @@
-"""Logged tracks from other tools, as target or obstacle motion: CSV, MAVLink .tlog,
+"""Logged tracks from other tools as target or obstacle motion: CSV, MAVLink .tlog,
 ArduPilot DataFlash .bin and PX4 ULog .ulg.
 
-A scenario names a track in a motion section (``kind = "track"``, see
-:class:`guidance.scenario.TrackMotion`); :func:`load_track` reads it into a
-:class:`Sampled` trajectory in the swarm frame, and a
-:class:`TrackReport` of what it had to handle. Every reader ends in the same cleaning
-step, so all formats behave alike:
-
-1. samples with a non-finite value are skipped (counted);
-2. time must not go backwards: a sample stamped earlier than the latest kept one is
-   dropped (counted as out of order; logs that restart their clock would otherwise
-   interleave two flights);
-3. samples with the same stamp are merged into their mean (counted as duplicates);
-4. intervals longer than ``GAP_FACTOR`` times the median interval are reported as gaps;
-   the track is interpolated linearly across them like anywhere else;
-5. a missing velocity is differentiated: central differences on the (non-uniform) time
-   grid (``numpy.gradient``, second order inside, one-sided at the ends), then, when
-   ``smoothing_s`` > 0, a centred moving average over a window of ``smoothing_s`` seconds
-   (every velocity sample within +-smoothing_s / 2). Positions are never smoothed.
-
-Time: scenario t = track stamp - first kept stamp - ``time_offset_s``; before its first
-sample a track holds its first position, after its last it holds the last (velocity 0).
-Geodetic positions go through :func:`guidance.frames.geodetic_to_swarm` about the
-scenario's origin, the conversion the bridge uses. Velocities recorded in NED (tlog,
-DataFlash GPS, ULog) are taken as swarm-frame velocities: the two tangent planes differ
-by a rotation of about 1.6e-4 rad per km from the origin.
-
-Anything unusable raises :class:`TrackError`, whose message names the file, the line,
-row or record, and the problem; nothing here lets a parser's traceback through.
+:func:`load_track` reads the track a ``kind = "track"`` motion names into a :class:`Sampled`
+trajectory in the swarm frame, through one cleaning step for every format, and a
+:class:`TrackReport`; anything unusable raises :class:`TrackError` naming the file, the
+record and the problem. The cleaning rules and time base are in docs/run-log.md.
 """
 
 from __future__ import annotations

@@ -26,6 +26,8 @@ from guidance.runtime.ports import free_tcp_port
 
 __all__ = [
     "DEFAULT_ENDPOINT",
+    "EXIT_ZENOH",
+    "SessionError",
     "add_zenoh_arguments",
     "config_from_args",
     "build_config",
@@ -101,6 +103,19 @@ def router_config(listen: list[str]) -> zenoh.Config:
     return cfg
 
 
+EXIT_ZENOH = 4  # the exit code of a command whose Zenoh session does not open
+
+
+class SessionError(RuntimeError):
+    """The Zenoh session did not open; the CLI prints the reason and exits with EXIT_ZENOH."""
+
+
 def open_session(cfg: zenoh.Config) -> zenoh.Session:
-    """Open a session; the caller closes it on every path (``with`` or ``close()``)."""
-    return zenoh.open(cfg)
+    """Open a session; the caller closes it on every path (``with`` or ``close()``).
+
+    Raises :class:`SessionError` (one line: why) instead of Zenoh's ``ZError``.
+    """
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise SessionError(f"cannot open the Zenoh session: {exc}") from None
