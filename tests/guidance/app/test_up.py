@@ -81,7 +81,9 @@ def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
 
 def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> None:
     base = load_scenario("paper-4.2a")
-    text = Path(base.path).read_text().replace("duration_s = 8.0", "duration_s = 14.0")
+    # Long enough that the swarm re-converges after the daemon's restart, however slowly a
+    # loaded machine starts it (the world's clock runs on while the vehicles hover).
+    text = Path(base.path).read_text().replace("duration_s = 8.0", "duration_s = 24.0")
     path = tmp_path / "paper-long.toml"
     path.write_text(text)
     sc = load_scenario(path)
@@ -104,7 +106,9 @@ def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> 
         assert max(moved.values()) < 0.2, moved  # hovering, although the target flies on
         stack.restart("daemon")
         assert wait_until(lambda: len(v.phases) == 3 and all(p == "flying" for p in v.phases.values()), 20, 0.1), v.phases
-        assert wait_until(lambda: v.world_started and not v.world_running, 30, 0.1)  # the scenario runs to its end
+        resumed_st = v.world_st
+        assert resumed_st <= 16.0, f"guidance resumed at t = {resumed_st:.1f} s: too late to judge the end"
+        assert wait_until(lambda: v.world_started and not v.world_running, 40, 0.1)  # the scenario runs to its end
     finally:
         stack.shutdown()
     assert not stack.crashed(), {n: p.tail() for n, p in stack.parts.items()}
