@@ -109,6 +109,16 @@ class Client:
                 out.append(m)
         return out
 
+    def collect_until(self, done, timeout_s: float) -> list:
+        """Messages received until ``done(messages so far)`` holds or ``timeout_s`` (s) passes."""
+        out: list = []
+        end = time.monotonic() + timeout_s
+        while not done(out) and time.monotonic() < end:
+            m = self.conn.recv_match(blocking=True, timeout=max(0.01, end - time.monotonic()))
+            if m is not None and m.get_type() != "BAD_DATA":
+                out.append(m)
+        return out
+
     def command(self, cmd: int, *params: float, timeout: float = 2.0, target: int | None = None):
         """COMMAND_LONG and its COMMAND_ACK (or None), resent every 0.5 s like MAVSDK."""
         p = list(params) + [0.0] * (7 - len(params))

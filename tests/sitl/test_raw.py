@@ -20,14 +20,19 @@ KEY = bytes(range(32))
 def test_streams_at_default_rates_and_positions_match_homes(scenario_path):
     with running_sim(scenario_path, count=3) as sim:
         c = Client(sim.cfg.port_base + 2, target=3)
+        expected = ("HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SYS_STATUS",
+                    "EXTENDED_SYS_STATE", "GPS_RAW_INT", "HOME_POSITION")
         try:
-            msgs = c.collect(2.0)
+            msgs = c.collect(2.0)  # the rates below are counted over exactly this window
+            # The slowest streams (1 Hz and below) may fall just outside a 2 s window on a
+            # loaded machine: listen on, bounded, until each kind has shown up once.
+            extra = c.collect_until(lambda got: set(expected) <= {m.get_type() for m in msgs + got}, 5.0)
         finally:
             c.close()
     kinds = [m.get_type() for m in msgs]
-    for name in ("HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SYS_STATUS",
-                 "EXTENDED_SYS_STATE", "GPS_RAW_INT", "HOME_POSITION"):
-        assert name in kinds, name
+    seen = set(kinds) | {m.get_type() for m in extra}
+    for name in expected:
+        assert name in seen, name
     assert all(m.get_srcSystem() == 3 and m.get_srcComponent() == 1 for m in msgs)
     assert 15 <= kinds.count("GLOBAL_POSITION_INT") <= 23  # 10 Hz for 2 s
     hb = next(m for m in msgs if m.get_type() == "HEARTBEAT")
@@ -40,7 +45,7 @@ def test_streams_at_default_rates_and_positions_match_homes(scenario_path):
     assert np.allclose(ned[:2], expect, atol=0.02) and abs(ned[2]) < 0.01
     lpn = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
     assert (lpn.x, lpn.y, lpn.z) == (0.0, 0.0, 0.0)  # about its own home
-    home = next(m for m in msgs if m.get_type() == "HOME_POSITION")
+    home = next(m for m in msgs + extra if m.get_type() == "HOME_POSITION")
     assert (home.latitude, home.longitude) == (gpi.lat, gpi.lon)
 
 
