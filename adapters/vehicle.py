@@ -20,7 +20,7 @@ import time
 from typing import Callable
 
 from adapters.lifecycle import AIRBORNE, Lifecycle, altitude_hold, guidance_decision
-from adapters.links import Link, Pending
+from adapters.links import Link, Pending, Telemetry
 from adapters.roster import VehicleSpec
 from adapters.zenoh_io import ZenohIO
 from guidance.contracts import wire
@@ -119,7 +119,15 @@ class VehicleBridge:
         link, t, ph = self.link, self.link.telem, self.lc.phase
         if not link.is_open:
             self._open(now)
-            return
+        else:
+            self._tick_open(now, link, t, ph)
+        # Every path, the opening tick too: its phase may not last to the next tick (a
+        # heartbeat already waiting), and a link that cannot open still shows why.
+        if now >= self._next_status:
+            self.publish_status()
+
+    def _tick_open(self, now: float, link: Link, t: Telemetry, ph: str) -> None:
+        """One tick of an open link: its checks, the phase's step, the setpoint stream."""
         link.service(now)
         if self.stop_requested:
             self._stop_step(now)
@@ -138,8 +146,6 @@ class VehicleBridge:
                 self._disarmed_since = None
             self._PHASE_STEPS[self.lc.phase](self, now)
         self._stream(now)
-        if now >= self._next_status:
-            self.publish_status()
 
     def _open(self, now: float) -> None:
         if now < self._next_open:
@@ -152,10 +158,6 @@ class VehicleBridge:
             if now - self.started > self.cfg.connect_timeout_s:
                 self.lc.to("error", self.lc.detail)
                 self.done = True
-            return
-        # The first phase is announced too: the next tick may already leave it (a heartbeat
-        # waiting in the socket), and a status is sent on every change.
-        self.publish_status()
 
     def _restart(self, reason: str) -> None:
         self.restarts += 1

@@ -71,6 +71,7 @@ import numpy as np
 from bench.proc import cpu_seconds
 from guidance.runtime.processes import ChildProcess, cli_argv
 from sitl.cli import READY_PREFIX
+from sitl.config import sysid_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -431,7 +432,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     for i in range(n):
         r = NedRotation(origin, float(lat[i]), float(lon[i]))
         rot[i] = r.m[0:2, 0:2]
-    sysids = np.array([(sc.vehicles.sysid_base - 1 + i) % 255 + 1 for i in range(n)])  # as sitl.sim.sysid_for
+    sysids = np.array([sysid_for(sc.vehicles.sysid_base, i) for i in range(n)])
     mres = match(rec, arrivals, rot, sysids, id_base, w0, w1 - 0.3)
     lat_ms = mres.pop("latency_s") * 1e3
     lat_done_ms = mres.pop("latency_after_publish_s") * 1e3

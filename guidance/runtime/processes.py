@@ -17,7 +17,24 @@ from pathlib import Path
 
 from guidance.runtime.signals import stop_child
 
-__all__ = ["ChildProcess", "cli_argv", "daemon_command", "start_daemon"]
+__all__ = ["ChildProcess", "cli_argv", "daemon_command", "poll_until", "start_daemon"]
+
+
+def poll_until(predicate: Callable[[], object], timeout_s: float, interval_s: float = 0.05,
+               give_up: Callable[[], object] | None = None) -> bool:
+    """Poll ``predicate`` every ``interval_s`` (s) until it holds, ``give_up()`` holds or ``timeout_s`` (s) passes.
+
+    Returns whether it holds; it is checked once more at the end, so a condition that holds
+    just as time runs out (or as the wait gives up) still counts.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        if give_up is not None and give_up():
+            break
+        time.sleep(interval_s)
+    return bool(predicate())
 
 
 def cli_argv(*args: str) -> list[str]:
@@ -110,14 +127,7 @@ class ChildProcess:
 
     def wait_for(self, predicate: Callable[[], object], timeout_s: float, interval_s: float = 0.05) -> bool:
         """Poll ``predicate`` until it holds (True), the child exits or ``timeout_s`` (s) passes (its last value)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            if not self.alive():
-                break
-            time.sleep(interval_s)
-        return bool(predicate())
+        return poll_until(predicate, timeout_s, interval_s, give_up=lambda: not self.alive())
 
     def wait_for_log(self, text: str, timeout_s: float = 10.0) -> bool:
         """Whether ``text`` appears in the log within ``timeout_s`` (s), or by the time the child exits."""

@@ -101,20 +101,14 @@ class Client:
 
     def collect(self, seconds: float, types=None) -> list:
         """Every message received for ``seconds`` (of ``types`` if given)."""
-        out = []
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            m = self.conn.recv_match(type=types, blocking=True, timeout=max(0.01, end - time.monotonic()))
-            if m is not None and m.get_type() != "BAD_DATA":
-                out.append(m)
-        return out
+        return self.collect_until(lambda _got: False, seconds, types)
 
-    def collect_until(self, done, timeout_s: float) -> list:
-        """Messages received until ``done(messages so far)`` holds or ``timeout_s`` (s) passes."""
+    def collect_until(self, done, timeout_s: float, types=None) -> list:
+        """Messages (of ``types`` if given) received until ``done(messages so far)`` holds or ``timeout_s`` (s) passes."""
         out: list = []
         end = time.monotonic() + timeout_s
         while not done(out) and time.monotonic() < end:
-            m = self.conn.recv_match(blocking=True, timeout=max(0.01, end - time.monotonic()))
+            m = self.conn.recv_match(type=types, blocking=True, timeout=max(0.01, end - time.monotonic()))
             if m is not None and m.get_type() != "BAD_DATA":
                 out.append(m)
         return out

@@ -23,6 +23,7 @@ from contextlib import contextmanager
 from guidance.runtime.ports import free_udp_base
 from guidance.runtime.processes import ChildProcess, cli_argv
 from sitl.cli import READY_PREFIX
+from sitl.config import sysid_for
 
 __all__ = ["SitlProcess", "sitl_process"]
 
@@ -58,7 +59,7 @@ class SitlProcess(ChildProcess):
         return f"udpin:127.0.0.1:{self.port_base + i}"
 
     def sysid(self, i: int) -> int:
-        return (self.sysid_base - 1 + i) % 255 + 1
+        return sysid_for(self.sysid_base, i)
 
     def output(self) -> str:
         return self.log_text()

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
+
+from guidance.runtime.processes import poll_until
 
 __all__ = ["wait_until", "expect_within"]
 
@@ -14,12 +15,7 @@ def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0, interval
     Returns whether it became true; it is checked once more at the deadline, so a condition
     that holds just as time runs out still counts.
     """
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(interval_s)
-    return bool(predicate())
+    return poll_until(predicate, timeout_s, interval_s)
 
 
 def expect_within(predicate: Callable[[], object], timeout_s: float = 5.0, what: str = "condition",
