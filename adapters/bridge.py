@@ -17,7 +17,9 @@ from collections import Counter
 from adapters.links import Link, make_link
 from adapters.roster import VehicleSpec
 from adapters.vehicle import VehicleBridge
-from adapters.zenoh_io import ZenohIO
+from adapters.zenoh_io import SetpointIn, ZenohIO
+from guidance.daemon.freshness import QueueLateness
+from guidance.daemon.ingest import LATE_COUNT_S
 
 __all__ = ["Bridge"]
 
@@ -33,7 +35,8 @@ class Bridge:
         (``adapters.links.pymavlink_link.QUIET_STREAMS``: LOCAL_POSITION_NED, ATTITUDE)."""
         self.scenario = scenario
         self.period = 1.0 / scenario.rates.setpoint_hz
-        self.io = ZenohIO(session, scenario.prefix, [s.uav_id for s in specs])
+        self.io = ZenohIO(session, scenario.prefix, [s.uav_id for s in specs],
+                          max_speed_mps=scenario.kinematics.speed_max_mps)  # absurd: 1.5 x the vehicle's limit
         self.name = name or f"pid{os.getpid()}"
 
         def link(s: VehicleSpec) -> Link:
@@ -52,6 +55,11 @@ class Bridge:
         self.wakeups = 0
         # Zenoh receipt -> MAVLink sent, per forwarded setpoint, since the last metrics (for the metrics)
         self._fwd_delay: list[float] = []
+        # Setpoints a queue held back (a healed partition delivers them in a burst) are judged by
+        # their age, not as fresh: the daemon's rule (guidance.daemon.freshness.QueueLateness).
+        self._lateness = QueueLateness()
+        self._judged: dict[int, SetpointIn] = {}
+        self.setpoints_late = 0
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> int:
         """Run until ``stop`` is set (then stop every vehicle in a controlled way) or ``duration_s`` passes."""
@@ -90,6 +98,7 @@ class Bridge:
                     if io.fresh_pending():  # a long tick (many vehicles) must not hold fresh setpoints back
                         self._forward_fresh()
                     v.link.pump()
+                    self._judge(v.id)
                     v.tick(now)
                     fd = v.link.fileno()
                     if registered.get(v) != fd:
@@ -126,6 +135,9 @@ class Bridge:
         by_id, setpoints, sent_rx = self.by_id, self.io.setpoints, []
         for uid in sorted(self.io.take_fresh()):  # ascending ids: the order the daemon computed them in
             v = by_id.get(uid)
+            sp = self._judge(uid)
+            if sp is not None and now - sp.rx > self.scenario.bridge.stale_s:
+                continue  # delivered late: not a fresh setpoint, whatever its receipt time
             if v is not None and v.forward(now):
                 sp = setpoints.get(uid)
                 if sp is not None:
@@ -135,6 +147,28 @@ class Bridge:
             delays = self._fwd_delay
             if len(delays) < 200_000:  # bounded between metrics
                 delays.extend(done - rx for rx in sent_rx)
+
+    def _judge(self, uid: int) -> SetpointIn | None:
+        """The UAV's latest setpoint, its receipt time (monotonic s) less what a queue held it back; once per sample."""
+        sp = self.io.setpoints.get(uid)
+        if sp is None or self._judged.get(uid) is sp:
+            return sp
+        self._judged[uid] = sp
+        late = self._lateness.lateness(uid, sp.rx, sp.t)
+        if late > 0.0:
+            sp.rx -= late
+            if late > LATE_COUNT_S:
+                self.setpoints_late += 1
+        return sp
+
+    def _mavlink_in(self) -> dict[str, int]:
+        """The links' incoming packet counts, summed (``PymavlinkLink.in_counts``; other back ends have none)."""
+        total: Counter[str] = Counter()
+        for v in self.vehicles:
+            counts = getattr(v.link, "in_counts", None)
+            if counts is not None:
+                total.update(counts())
+        return dict(total)
 
     def _metrics(self, win, final: bool = False, t0: float = 0.0, cpu0: float = 0.0):
         now, cpu = time.monotonic(), time.process_time()
@@ -154,8 +188,10 @@ class Bridge:
             "overruns": self.overruns,
             "tick_ms_max": round(1000 * self.tick_time_max, 3),
             "setpoints_received": self.io.received,
+            "setpoints_late": self.setpoints_late,
             "drops": dict(self.io.drops),
             "phases": dict(Counter(v.lc.phase for v in self.vehicles)),
+            "mavlink_in": self._mavlink_in(),
         }
         if self._fwd_delay:  # Zenoh receipt to the setpoint's sendto (ms), forwarded ones since the last metrics
             d = sorted(self._fwd_delay)

@@ -8,7 +8,7 @@ import logging
 from guidance.runtime.signals import stop_on_signals
 from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
-__all__ = ["register", "run", "parse_vehicle_arg"]
+__all__ = ["register", "run", "parse_vehicle_arg", "signing_key_arg"]
 
 log = logging.getLogger("adapters.cli")
 
@@ -25,6 +25,16 @@ def parse_vehicle_arg(text: str) -> tuple[int, str]:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return int(uid), url
+
+
+def signing_key_arg(text: str) -> bytes:
+    """``--signing-key HEX`` -> the 32-byte key (argparse type)."""
+    from guidance.contracts.mavcodec import parse_signing_key
+
+    try:
+        return parse_signing_key(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"signing key: {exc}") from None
 
 
 def register(subparsers) -> None:
@@ -46,6 +56,10 @@ def register(subparsers) -> None:
     p.add_argument("--quiet-streams", action="store_true",
                    help="ask each vehicle (pymavlink) to stop LOCAL_POSITION_NED and ATTITUDE, which the bridge never "
                         "reads (SET_MESSAGE_INTERVAL -1); not when another ground station shares the link")
+    p.add_argument("--signing-key", type=signing_key_arg, metavar="HEX",
+                   help="MAVLink 2 signing key (64 hex characters) for every link, over the scenario's "
+                        "[vehicles] signing_key: sign everything sent, accept only validly signed input "
+                        "(pymavlink back end; MAVSDK cannot sign)")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds (as on SIGTERM)")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -62,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in (("end_action", args.end_action), ("lost_action", args.lost_action)) if v}
     if changes:
         sc = msgspec.structs.replace(sc, bridge=msgspec.structs.replace(sc.bridge, **changes))
-    specs = vehicles_from_scenario(sc, args.vehicle, backend=args.backend)
+    specs = vehicles_from_scenario(sc, args.vehicle, backend=args.backend, signing_key=args.signing_key)
     if args.only_listed:
         listed = {uid for uid, _ in args.vehicle}
         specs = [s for s in specs if s.uav_id in listed]

@@ -12,7 +12,8 @@ Phases (the names are a contract: the world waits for "flying" on every UAV)::
     any phase -> waiting_position (vehicle rebooted or disarmed unexpectedly: restart, bounded)
 
 Nothing here does I/O: ``Lifecycle`` records and logs transitions, ``guidance_decision``
-turns setpoint age and guidance liveliness into fly / hover / lost, ``altitude_hold``
+turns setpoint age and guidance liveliness into fly / hover / lost, ``held_setpoint_scale``
+fades a setpoint that is held for want of a newer one, ``altitude_hold``
 gives the vertical velocity that holds an altitude, ``position_fix`` says whether a
 vehicle's position is real (a fix, not the zeros ArduPilot streams before its EKF has an
 origin) and ``takeoff_altitude`` bounds the climb.
@@ -33,6 +34,7 @@ __all__ = [
     "Lifecycle",
     "IllegalTransition",
     "guidance_decision",
+    "held_setpoint_scale",
     "altitude_hold",
     "Decision",
     "null_position",
@@ -146,6 +148,22 @@ def guidance_decision(setpoint_age_s: float, guidance_alive: bool | None, stale_
     if setpoint_age_s > stale_s:
         return Decision("hover", f"setpoint {setpoint_age_s:.2f} s old (stale_s {stale_s:g})")
     return Decision("fly")
+
+
+def held_setpoint_scale(setpoint_age_s: float, hold_s: float, stale_s: float) -> float:
+    """The factor (0 to 1) on a held setpoint's horizontal velocity: 1 up to ``hold_s``, then
+    linearly down to 0 at ``stale_s``, where the vehicle hovers (``guidance_decision``).
+
+    ``hold_s`` is when a newer setpoint was due (the bridge uses 1.2 daemon periods); past it the
+    setpoint is open loop, and a vehicle closing on a neighbour should not keep closing at full
+    speed for the rest of ``stale_s``. Ages in s; ``hold_s >= stale_s`` keeps the full setpoint
+    until it is stale (no fade).
+    """
+    if setpoint_age_s >= stale_s:
+        return 0.0
+    if setpoint_age_s <= hold_s:
+        return 1.0
+    return (stale_s - setpoint_age_s) / (stale_s - hold_s)
 
 
 def altitude_hold(altitude_m: float, target_m: float, kp: float = 1.0, vz_max: float = 1.0) -> float:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from adapters.urls import LinkUrl, default_url, parse_url
 from guidance.contracts.scenario import ScenarioError
 
-__all__ = ["TemplateError", "VehicleSpec", "expand_url", "url_template_error", "vehicles_from_scenario"]
+__all__ = ["TemplateError", "VehicleSpec", "expand_url", "unsignable", "url_template_error", "vehicles_from_scenario"]
 
 _FIELD = re.compile(r"\{([^{}]*)\}")
 _OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
@@ -96,12 +96,15 @@ class VehicleSpec:
     autopilot: str | None = None
 
 
-def vehicles_from_scenario(scenario, extra: list[tuple[int, str]] | None = None, backend: str | None = None) -> list[VehicleSpec]:
+def vehicles_from_scenario(scenario, extra: list[tuple[int, str]] | None = None, backend: str | None = None,
+                           signing_key: bytes | None = None) -> list[VehicleSpec]:
     """The vehicles to bridge: the scenario's UAVs on their default URLs (``[vehicles] url``, else
     the PX4 scheme ``udpin:HOST:{port_base+i}``), ``[[vehicles.entries]]`` overriding by id, then
-    ``extra`` (``--vehicle ID=URL``) overriding or adding by id.
+    ``extra`` (``--vehicle ID=URL``) overriding or adding by id. ``signing_key`` (``--signing-key``)
+    signs every link, over the scenario's keys.
 
-    Raises ScenarioError, naming the scenario file and ``vehicles.url``, for a bad template.
+    Raises ScenarioError, naming the scenario file and ``vehicles.url``, for a bad template, and
+    for a signed vehicle on the MAVSDK back end (``unsignable``).
     """
     v = scenario.vehicles
     template = v.url
@@ -138,8 +141,25 @@ def vehicles_from_scenario(scenario, extra: list[tuple[int, str]] | None = None,
             uav_id=uid, index=index, url=url,
             backend=backend or (e.backend if e and e.backend else None) or scenario.bridge.backend,
             sysid=e.sysid if e else None,
-            signing_key=bytes.fromhex(key_hex) if key_hex else None,
+            signing_key=signing_key or (bytes.fromhex(key_hex) if key_hex else None),
             altitude_m=float(alt),
             autopilot=(e.autopilot if e else None) or v.autopilot,
         ))
+    why = unsignable(specs)
+    if why:
+        raise ScenarioError(f"{where}: {why}")
     return specs
+
+
+def unsignable(specs: list[VehicleSpec]) -> str | None:
+    """Why these vehicles cannot be bridged as configured: a signing key on the MAVSDK back end; else None.
+
+    MAVSDK has no MAVLink 2 signing (its maintainers: mavlink/MAVSDK#1060, "not planned"; the
+    bundled libcmavsdk has no signing symbol), so a signed link must use pymavlink.
+    """
+    signed = [s.uav_id for s in specs if s.signing_key and s.backend == "mavsdk"]
+    if not signed:
+        return None
+    ids = ",".join(map(str, signed))
+    return (f"UAV {ids}: MAVLink 2 signing with the MAVSDK back end: MAVSDK cannot sign; "
+            "use --backend pymavlink (the default) on signed links")

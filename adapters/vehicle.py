@@ -3,9 +3,10 @@
 One tick of one vehicle reads top to bottom::
 
     link.service()          resend commands, heartbeat to the vehicle
-    link checks             heartbeat age -> link_lost; reboot or unexpected disarm -> restart
+    link checks             age of the last valid message -> link_lost; reboot or unexpected disarm -> restart
     phase step              the lifecycle (adapters.lifecycle): commands, confirmations, failsafes
-    stream                  SET_POSITION_TARGET_LOCAL_NED, unless a fresh one was forwarded within RESEND_AFTER periods
+    stream                  SET_POSITION_TARGET_LOCAL_NED, unless a fresh one was forwarded within RESEND_AFTER periods;
+                            a held setpoint fades to zero by stale_s (adapters.lifecycle.held_setpoint_scale)
     status                  VehicleStatus on every transition and at 1 Hz
 
 Each GLOBAL_POSITION_INT becomes a UavState in the swarm frame (guidance.contracts.frames) as
@@ -24,6 +25,7 @@ from adapters.lifecycle import (
     Lifecycle,
     altitude_hold,
     guidance_decision,
+    held_setpoint_scale,
     null_position,
     position_fix,
     takeoff_altitude,
@@ -98,6 +100,10 @@ class VehicleBridge:
         self._not_external_since: float | None = None
         self._disarmed_since: float | None = None
         self._sp_base = 0.0  # setpoint ages count from here while none has arrived since it
+        # A setpoint is held (open loop) once a newer one was due: from then on it fades to zero by stale_s.
+        self._hold_s = RESEND_AFTER / scenario.rates.guidance_hz
+        self._timeout_pending: Pending | None = None  # the PARAM_SET of the vehicle's own setpoint-loss timeout
+        self._timeout_done = self.cfg.setpoint_timeout_s == 0  # 0: leave the vehicle's own value
         self._next_open = 0.0
         self._alive = False
         self.period = 1.0 / scenario.rates.setpoint_hz
@@ -176,8 +182,10 @@ class VehicleBridge:
         link.service(now)
         if self.stop_requested:
             self._stop_step(now)
-        elif ph not in ("connecting", "link_lost") and now - t.hb_rx > self.cfg.link_timeout_s:
-            self._link_lost(f"no heartbeat for {now - t.hb_rx:.1f} s")
+        elif ph not in ("connecting", "link_lost") and now - t.last_rx > self.cfg.link_timeout_s:
+            # Any valid message shows the link is up, not only a heartbeat: at 1 Hz, a lossy link drops
+            # three in a row often enough while positions at the telemetry rate still arrive (docs/faults.md).
+            self._link_lost(f"no message from the vehicle for {now - t.last_rx:.1f} s")
         else:
             if t.reboots > self._reboots_seen:
                 self._reboots_seen = t.reboots
@@ -340,7 +348,33 @@ class VehicleBridge:
             self.lc.to("configuring", f"{why}; home ({src}) {self.home_above_origin:+.2f} m about the origin; "
                                       f"take-off to {self.takeoff_rel:.2f} m")
 
+    def _setpoint_timeout_set(self) -> bool:
+        """Set the vehicle's own setpoint-loss timeout (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT) to
+        ``bridge.setpoint_timeout_s``, once per vehicle: True when done (set, or refused: then it keeps its own).
+
+        One PARAM_SET, which the link resends until PARAM_VALUE echoes the value (bounded); a phase change
+        cancels it, and it starts again when ``configuring`` comes back.
+        """
+        if self._timeout_done:
+            return True
+        p = self._timeout_pending
+        if p is None or (p.done and p.result == "CANCELLED"):
+            self._timeout_pending = self.link.set_setpoint_timeout(self.cfg.setpoint_timeout_s)
+            return False
+        if not p.done:
+            return False
+        self._timeout_done = True
+        if p.ok:
+            self.log.info("uav %d: %s = %g s (bridge.setpoint_timeout_s): the vehicle stops this long after its "
+                          "last setpoint", self.id, p.what.removeprefix("set "), self.cfg.setpoint_timeout_s)
+        else:
+            self.log.warning("uav %d: %s to %g s (bridge.setpoint_timeout_s) failed: %s; the vehicle keeps its own "
+                             "timeout", self.id, p.what, self.cfg.setpoint_timeout_s, p.result)
+        return True
+
     def _phase_configuring(self, now: float) -> None:
+        if not self._setpoint_timeout_set():
+            return
         p = self._pending
         t = self.link.telem
         if t.autopilot == "ardupilot":
@@ -419,10 +453,13 @@ class VehicleBridge:
         elif r:
             self.lc.to("error", r)
 
+    def _setpoint_age(self, now: float, sp) -> float:
+        """Seconds since the latest setpoint's receipt (or since ``_sp_base``, if it is older)."""
+        return now - (self._sp_base if sp is None or sp.rx < self._sp_base else sp.rx)
+
     def _decision(self, now: float):
-        sp = self.io.setpoints.get(self.id)
-        base = self._sp_base if sp is None or sp.rx < self._sp_base else sp.rx
-        return guidance_decision(now - base, self.io.guidance_alive(), self.cfg.stale_s, self.cfg.lost_s)
+        age = self._setpoint_age(now, self.io.setpoints.get(self.id))
+        return guidance_decision(age, self.io.guidance_alive(), self.cfg.stale_s, self.cfg.lost_s)
 
     def _fly_or_hover(self, now: float) -> None:
         d = self._decision(now)
@@ -494,7 +531,7 @@ class VehicleBridge:
             self._finish(f"stop timed out after {self.cfg.stop_timeout_s:g} s ({self.lc.detail})")
             return
         if ph != "stopping":
-            if ph not in AIRBORNE or now - t.hb_rx > self.cfg.link_timeout_s:
+            if ph not in AIRBORNE or now - t.last_rx > self.cfg.link_timeout_s:
                 self._finish("stopped")
                 return
             hover = ph in ("pre_offboard", "entering_offboard", "flying", "hover") and t.external and self.cfg.stop_hover_s > 0
@@ -572,7 +609,8 @@ class VehicleBridge:
         if ph == "flying":
             sp = self.io.setpoints.get(self.id)
             if sp is not None:
-                vx, vy = sp.vx, sp.vy
+                k = held_setpoint_scale(self._setpoint_age(now, sp), self._hold_s, self.cfg.stale_s)
+                vx, vy = k * sp.vx, k * sp.vy
         alt = -self.pos[2]
         vd = altitude_hold(alt, self.spec.altitude_m, self.cfg.altitude_kp, self.cfg.vz_max_mps) if math.isfinite(alt) else 0.0
         vn, ve, vd0 = self.rot.to_vehicle(vx, vy, 0.0)

@@ -4,7 +4,8 @@ Everything goes through ``guidance.contracts.wire`` (keys, payloads, encodings).
 callbacks only decode, validate and store the latest setpoint per UAV with its receipt
 time on this process's monotonic clock (a slow callback would stall the whole session's
 receive path); the bridge's loop reads them. Invalid payloads are dropped and counted by
-reason.
+reason; so are setpoints that decode but no guidance daemon would send (``absurd``: faster
+than the vehicle can fly, or stamped far in the future), each reason logged once per key.
 
 Fresh setpoints wake the bridge: a callback also notes the UAV id in a "fresh" set and,
 if no wake-up is pending yet, writes one byte to a socketpair whose reading end
@@ -26,9 +27,34 @@ import zenoh
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 
-__all__ = ["ZenohIO", "SetpointIn"]
+__all__ = ["ZenohIO", "SetpointIn", "absurd", "FUTURE_LIMIT_S", "SPEED_MARGIN"]
 
 log = logging.getLogger("adapters.zenoh")
+# A setpoint stamped (``t``, the sender's Unix time) more than this ahead of the bridge's clock is
+# dropped: no daemon's clock is a day ahead, and staleness is judged on receipt anyway.
+FUTURE_LIMIT_S = 86400.0
+# A setpoint is absurd above this many times the vehicle's limit, not at it. The check is for what no
+# daemon sends (garbage, a broken or hostile publisher), not the speed limit itself: the autopilot
+# clamps to its own (PX4 MPC_XY_VEL_MAX, ArduPilot WPNAV_SPEED) and the stand-in to speed_max_mps.
+# The law saturates at law.v_max <= speed_max_mps (checked at scenario load), and a saturated
+# setpoint at v_max == speed_max_mps comes out of the float/wire rounding a hair over it: it must
+# fly, not be dropped. 1.5 leaves room for that and still drops the setpoints no swarm flies.
+SPEED_MARGIN = 1.5
+
+
+def absurd(vx: float, vy: float, t: float, max_speed_mps: float, now: float) -> str | None:
+    """Why a decoded setpoint is one no daemon sends ("speed", "future"), or None.
+
+    vx, vy: m/s (swarm frame); t: its stamp and ``now`` the bridge's clock, Unix s; max_speed_mps:
+    the vehicle's limit (the scenario's ``kinematics.speed_max_mps``; the law saturates its
+    setpoints at ``law.v_max``, at most that): faster than ``SPEED_MARGIN`` times it is "speed".
+    """
+    limit = SPEED_MARGIN * max_speed_mps
+    if vx * vx + vy * vy > limit * limit:
+        return "speed"
+    if t - now > FUTURE_LIMIT_S:
+        return "future"
+    return None
 
 
 class SetpointIn:
@@ -43,8 +69,12 @@ class SetpointIn:
 class ZenohIO:
     """One session's publishers and subscribers for the UAVs this bridge serves."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, ids: list[int]) -> None:
+    def __init__(self, session: zenoh.Session, prefix: str, ids: list[int],
+                 max_speed_mps: float = wire.MAX_SPEED_MPS) -> None:
+        """max_speed_mps: the vehicle's limit (m/s, horizontal); setpoints over ``SPEED_MARGIN`` times it are absurd."""
         self.session = session
+        self.max_speed_mps = max_speed_mps
+        self._logged: set[tuple[str, str]] = set()  # (reason, key) of each absurd setpoint logged
         self.keys = Keys(prefix)
         self.ids = set(ids)
         self.setpoints: dict[int, SetpointIn] = {}
@@ -94,6 +124,10 @@ class ZenohIO:
             return
         if sp.id not in self.ids:
             return
+        why = absurd(sp.vx, sp.vy, sp.t, self.max_speed_mps, time.time())
+        if why:
+            self._absurd(why, str(sample.key_expr), f"vx {sp.vx:g} vy {sp.vy:g} m/s, t {sp.t:.3f}")
+            return
         self.received += 1
         self.setpoints[sp.id] = SetpointIn(sp.vx, sp.vy, rx, sp.t, sp.branch)
         self._note_fresh((sp.id,))
@@ -104,13 +138,27 @@ class ZenohIO:
         if b is None:
             return
         mine = []
+        now = time.time()
         for i, uid in enumerate(b.ids):
             if uid in self.ids:
+                why = absurd(b.vx[i], b.vy[i], b.t, self.max_speed_mps, now)
+                if why:
+                    self._absurd(why, str(sample.key_expr), f"UAV {uid} vx {b.vx[i]:g} vy {b.vy[i]:g} m/s, t {b.t:.3f}")
+                    continue
                 self.received += 1
                 self.setpoints[uid] = SetpointIn(b.vx[i], b.vy[i], rx, b.t, wire.BRANCH_NAMES[b.branch[i]])
                 mine.append(uid)
         if mine:
             self._note_fresh(mine)
+
+    def _absurd(self, why: str, key: str, what: str) -> None:
+        """Count a dropped absurd setpoint by reason; log the first of each reason per key."""
+        self.drops[f"absurd_{why}"] += 1
+        if (why, key) not in self._logged:
+            self._logged.add((why, key))
+            limit = (f"beyond {SPEED_MARGIN:g} x {self.max_speed_mps:g} m/s" if why == "speed"
+                     else f"more than {FUTURE_LIMIT_S:g} s ahead of this clock")
+            log.warning("%s: setpoint dropped (%s %s; further ones only counted, drops.absurd_%s)", key, what, limit, why)
 
     def _note_fresh(self, ids) -> None:
         """Mark ``ids`` fresh; wake the bridge thread unless a wake-up is already on its way."""

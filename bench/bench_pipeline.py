@@ -47,6 +47,14 @@ the bench waits ``--settle`` s, then measures for ``--seconds`` s: CPU of every 
   bridge stamped that state (``t`` of the UavState, set when the bridge handled the
   GLOBAL_POSITION_INT), both against the telemetry period.
 
+With ``--secure`` each N (and each ``--publish``) is run twice in one invocation, over plain
+``tcp/`` and over the secure profile (docs/security.md: ``tls/`` with mutual TLS, user/password
+and the router's default-deny access control, each part its own certificate from
+``guidance.runtime.security.profile.write_profile``), and the table's ``transport`` column tells
+them apart: the latency cost of TLS is the difference of the two rows.
+
+    python -m bench.bench_pipeline --n 10 100 --seconds 5 --secure
+
 Goals for comparison (issue 5, not asserted): at N = 100 latency median <= 2 ms and
 p99 <= 10 ms; input age <= one telemetry period + 2 ms. Not a test: the figures depend on
 the machine and on whatever else runs on it.
@@ -132,14 +140,14 @@ def port_block(n: int, host: str = "127.0.0.1") -> int:
 
 # ----------------------------------------------------------------------------- the daemon child
 def daemon_child(argv: list[str]) -> int:
-    """``--daemon-child SCENARIO ENDPOINT OUT.npz PUBLISH``: the real daemon, recording its ticks."""
+    """``--daemon-child SCENARIO ENDPOINT OUT.npz PUBLISH [ZENOH_CONFIG]``: the real daemon, recording its ticks."""
     import zenoh
 
     from guidance.contracts.scenario import load_scenario
     from guidance.daemon.service import GuidanceDaemon
     from guidance.runtime.zenoh_session import build_config
 
-    path, endpoint, out, publish = argv
+    path, endpoint, out, publish, *config = argv
     scenario = load_scenario(path)
     stop = threading.Event()
     recording = threading.Event()
@@ -164,7 +172,7 @@ def daemon_child(argv: list[str]) -> int:
                             bridge_age.astype(np.float32), r.input_age_s.astype(np.float32)))
             return r
 
-    with zenoh.open(build_config("client", [endpoint], [])) as session:
+    with zenoh.open(build_config("client", [endpoint], [], config[0] if config else None)) as session:
         d = RecordingDaemon(scenario, session, metrics_period_s=1.0, publish=publish)
         d.start()
         try:
@@ -297,7 +305,7 @@ def bridge_slices(n: int, bridges: int) -> list[range]:
 
 
 def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path, publish: str = "keys",
-            bridges: int = 1, quiet_streams: bool = False) -> dict:
+            bridges: int = 1, quiet_streams: bool = False, secure: bool = False) -> dict:
     import zenoh
 
     from guidance.contracts import wire
@@ -315,7 +323,16 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     ids = sc.uav_ids()
     id_base = sc.swarm.id_base
     keys = Keys(sc.prefix)
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    ep = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_tcp_port()}"
+    certs = work / "certs"
+    if secure:  # every part its own identity, the router's default-deny access control (docs/security.md)
+        from guidance.runtime.security.profile import write_profile
+
+        write_profile(certs, ["daemon", "bridge", "world", "view"], prefixes=[sc.prefix])
+
+    def identity(part: str) -> list[str]:
+        return ["--zenoh-config", str(certs / f"{part}.json5")] if secure else []
+
     tlog = str(work / f"sitl-{n}.tlog")
     rec_path = str(work / f"daemon-{n}.npz")
     procs: list[ChildProcess] = []
@@ -327,7 +344,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
     phases: dict[int, str] = {}
     metrics: dict[str, dict] = {}
-    result: dict = {"n": n, "publish": publish, "bridges": len(bridge_slices(n, bridges)), "quiet_streams": quiet_streams}
+    result: dict = {"n": n, "transport": "mtls" if secure else "tcp", "publish": publish, "bridges": len(bridge_slices(n, bridges)), "quiet_streams": quiet_streams}
 
     def on_status(s) -> None:  # noqa: ANN001
         st = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
@@ -340,16 +357,17 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
     session = None
     subs = []
     try:
-        start("router", cli_argv("router", "--listen", ep)).wait_ready("router listening", 20)
-        session = zenoh.open(build_config("client", [ep], []))
+        start("router", cli_argv("router", "--listen", ep, *(["--certs", str(certs)] if secure else [])
+                                 )).wait_ready("router listening", 60)
+        session = zenoh.open(build_config("client", [ep], [], certs / "view.json5" if secure else None))
         subs = [session.declare_subscriber(keys.status("*"), on_status),
                 session.declare_subscriber(keys.metrics("*", "*"), on_metrics)]
         zargs = ["--mode", "client", "--connect", ep]
         sitl = start("sitl", cli_argv("sitl", str(path), "--port-base", str(port_base), "--tlog", tlog,
-                                      "--hold-until-flying", "--summary-every", "5", *zargs))
+                                      "--hold-until-flying", "--summary-every", "5", *identity("world"), *zargs))
         sitl.wait_ready(READY_PREFIX, 120)
         daemon = start("daemon", [sys.executable, "-m", "bench.bench_pipeline", "--daemon-child", str(path), ep, rec_path,
-                                  publish])
+                                  publish, *([str(certs / "daemon.json5")] if secure else [])])
         t_bridge = time.monotonic()
         bridge_procs = []
         slices = bridge_slices(n, bridges)
@@ -362,7 +380,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
                     cmd += ["--vehicle", f"{ids[i]}=udpin:{sc.vehicles.host}:{port_base + i}"]
             if quiet_streams:
                 cmd.append("--quiet-streams")
-            bridge_procs.append(start("bridge" if len(slices) == 1 else f"bridge{b}", cmd + zargs))
+            bridge_procs.append(start("bridge" if len(slices) == 1 else f"bridge{b}", cmd + identity("bridge") + zargs))
         end = t_bridge + bringup_timeout
         last_print = 0.0
         while time.monotonic() < end:
@@ -461,7 +479,7 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
 
 def table(results: list[dict]) -> str:
-    head = ("N", "setpoints", "bridges", "quiet", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
+    head = ("N", "transport", "setpoints", "bridges", "quiet", "bring-up s", "latency med ms", "p99 ms", "from tick end med/p99 ms", "daemon tick med/p99 ms", "delivered %", "state age med/p99 ms (daemon rx)",
             "since bridge med/p99 ms", "telem period ms", "sp Hz at vehicle",
             "CPU % router/sitl/bridge(s)/daemon", "bridge rx->sent med/p99 ms")
     rows = [head]
@@ -471,7 +489,7 @@ def table(results: list[dict]) -> str:
         p50 = [m["forward_delay_ms_p50"] for m in bm if m.get("forward_delay_ms_p50") is not None]
         p99 = [m["forward_delay_ms_p99"] for m in bm if m.get("forward_delay_ms_p99") is not None]
         fwd = f"{max(p50):.2f} / {max(p99):.2f}" if p50 and p99 else "-"
-        rows.append((str(r["n"]), r.get("publish", "keys"), str(r.get("bridges", 1)),
+        rows.append((str(r["n"]), r.get("transport", "tcp"), r.get("publish", "keys"), str(r.get("bridges", 1)),
                      "yes" if r.get("quiet_streams") else "no", f"{r['bringup_s']:.1f}", f"{r['latency_ms']['median']:.2f}", f"{r['latency_ms']['p99']:.2f}",
                      f"{r['latency_after_tick_end_ms']['median']:.2f} / {r['latency_after_tick_end_ms']['p99']:.2f}",
                      f"{r['daemon_tick_ms']['median']:.2f} / {r['daemon_tick_ms']['p99']:.2f}",
@@ -502,6 +520,9 @@ def main() -> int:
                          "default 1")
     ap.add_argument("--quiet-streams", action="store_true",
                     help="bridges ask the stand-in to stop LOCAL_POSITION_NED and ATTITUDE (never read by the bridge)")
+    ap.add_argument("--secure", action="store_true",
+                    help="run each case twice, over tcp/ and over the secure profile (mutual TLS, user/password, "
+                         "access control), to measure the cost of TLS")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
     args = ap.parse_args()
@@ -510,14 +531,17 @@ def main() -> int:
     try:
         for n in args.n:
             for publish in args.publish:
-                print(f"N={n}, setpoints as {publish}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
-                r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish, args.bridges,
-                              args.quiet_streams)
-                results.append(r)
-                print(json.dumps(r, indent=None, default=float), flush=True)
-                for f in (work / f"{n}-{publish}").glob("*.tlog"):
-                    if not args.keep:
-                        f.unlink()
+                for secure in (False, True) if args.secure else (False,):
+                    name = f"{n}-{publish}" + ("-mtls" if secure else "")
+                    print(f"N={n}, setpoints as {publish}, {'mtls' if secure else 'tcp'}: starting router, stand-in, "
+                          f"daemon, bridge (work dir {work})", flush=True)
+                    r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / name, publish, args.bridges,
+                                args.quiet_streams, secure)
+                    results.append(r)
+                    print(json.dumps(r, indent=None, default=float), flush=True)
+                    for f in (work / name).glob("*.tlog"):
+                        if not args.keep:
+                            f.unlink()
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)

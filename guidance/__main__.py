@@ -1,7 +1,5 @@
 """``python -m guidance``: the ``swarm-guidance`` command."""
 
-import sys
+from guidance.app.cli import run
 
-from guidance.app.cli import main
-
-sys.exit(main())
+run()

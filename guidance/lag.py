@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["brake_cap", "safe_speed"]
+__all__ = ["brake_cap", "cap_along", "safe_speed", "unit_towards"]
 
 _DENSE_MAX = 48
 _NEIGHBOURS = 6  # the nearest this many neighbours each bound the command (a hexagonal ring)
@@ -33,7 +33,16 @@ def safe_speed(room_m: np.ndarray, lag_s: float, accel_mps2: float) -> np.ndarra
     return accel_mps2 * (np.sqrt(lag_s * lag_s + 2.0 * g / accel_mps2) - lag_s)
 
 
-def _cap_along(u: np.ndarray, n: np.ndarray, limit: np.ndarray) -> np.ndarray:
+def unit_towards(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Length (m), unit vector and ``length > 0`` of each row of rel (N, 2); a zero row's unit is (0, 0)."""
+    d = np.hypot(rel[:, 0], rel[:, 1])
+    ok = d > 0
+    unit = np.zeros_like(rel)
+    unit[ok] = rel[ok] / d[ok, None]
+    return d, unit, ok
+
+
+def cap_along(u: np.ndarray, n: np.ndarray, limit: np.ndarray) -> np.ndarray:
     """Cut the component of each row of u along unit n down to ``limit`` where it exceeds it."""
     along = u[:, 0] * n[:, 0] + u[:, 1] * n[:, 1]
     excess = np.maximum(along - limit, 0.0)
@@ -58,20 +67,12 @@ def brake_cap(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, lag_s: float,
             _, nn = cKDTree(q).query(q, k=k + 1)
             nearest = nn[:, 1:]
         for c in range(k):  # nearest first
-            rel = q[nearest[:, c]] - q
-            d = np.hypot(rel[:, 0], rel[:, 1])
-            ok = d > 0
-            unit = np.zeros_like(rel)
-            unit[ok] = rel[ok] / d[ok, None]
+            d, unit, ok = unit_towards(q[nearest[:, c]] - q)
             limit = np.where(ok, safe_speed((d - neighbour_margin_m) / 2.0, lag_s, accel_mps2), np.inf)
-            out = _cap_along(out, unit, limit)
+            out = cap_along(out, unit, limit)
     for ob in obstacles:
-        rel = ob[None, 0:2] - q
-        d = np.hypot(rel[:, 0], rel[:, 1])
-        ok = d > 0
-        unit = np.zeros_like(rel)
-        unit[ok] = rel[ok] / d[ok, None]
+        d, unit, ok = unit_towards(ob[None, 0:2] - q)
         toward_agent = -(unit[:, 0] * ob[2] + unit[:, 1] * ob[3])  # the obstacle's speed toward the agent
         limit = safe_speed(d - ob[4] - obstacle_margin_m, lag_s, accel_mps2) - toward_agent
-        out = _cap_along(out, unit, np.where(ok, limit, np.inf))
+        out = cap_along(out, unit, np.where(ok, limit, np.inf))
     return out

@@ -33,6 +33,8 @@ __all__ = [
     "BRANCH_NAMES",
     "setpoints",
     "evaluate",
+    "close_pairs",
+    "upper_pairs",
     "validate_inputs",
 ]
 
@@ -121,13 +123,24 @@ def _shape_text(shape: tuple[int | None, ...]) -> str:
     return "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
 
 
+def _target_array(name: str, value: object, n: int) -> np.ndarray:
+    """One target for the whole swarm, shape (2,), or one per agent, shape (N, 2)."""
+    try:
+        per_agent = np.ndim(value) == 2
+    except (TypeError, ValueError):
+        per_agent = False  # _as_array names the problem
+    if per_agent:
+        return _as_array(name, value, (n, 2))
+    return _as_array(name, value, (2,))
+
+
 def validate_inputs(
     positions: object, target_pos: object, target_vel: object, obstacles: object
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Check and convert the law's inputs; raise ``ValueError`` naming the bad argument."""
     q = _as_array("positions", positions, (None, 2))
-    q_tar = _as_array("target_pos", target_pos, (2,))
-    v_tar = _as_array("target_vel", target_vel, (2,))
+    q_tar = _target_array("target_pos", target_pos, q.shape[0])
+    v_tar = _target_array("target_vel", target_vel, q.shape[0])
     if obstacles is None or (hasattr(obstacles, "__len__") and len(obstacles) == 0):  # type: ignore[arg-type]
         obs = np.zeros((0, 5))
     else:
@@ -147,7 +160,8 @@ def setpoints(
     """Commanded planar velocity of every agent (m/s), shape (N, 2) float64.
 
     positions:  (N, 2) agent positions (m).
-    target_pos: (2,) target position (m); target_vel: (2,) its velocity (m/s).
+    target_pos: (2,) target position (m); target_vel: (2,) its velocity (m/s). Either may
+                instead be (N, 2): a target per agent (each agent's own, as mode "slots" uses).
     obstacles:  (M, 5) rows ``[x, y, vx, vy, radius]`` (m, m/s, m); M may be 0.
     """
     return evaluate(positions, target_pos, target_vel, obstacles, params).setpoints
@@ -175,7 +189,7 @@ def evaluate(
         result = _evaluate(q, q_tar, v_tar, obs, params)
         bad = ~np.all(np.isfinite(result.setpoints), axis=1)
         if np.any(bad):
-            result.setpoints[bad] = _far_field(q[bad], q_tar, params)
+            result.setpoints[bad] = _far_field(q[bad], q_tar if q_tar.ndim == 1 else q_tar[bad], params)
             result.saturated[bad] = True
     return result
 
@@ -204,7 +218,7 @@ def _evaluate(q: np.ndarray, q_tar: np.ndarray, v_tar: np.ndarray, obs: np.ndarr
     push_y = (push * ny).sum(axis=1)
 
     # --- neighbours: pairs strictly closer than r (dense for small N, KD-tree above)
-    i_idx, j_idx = _close_pairs(q, p.r)
+    i_idx, j_idx = close_pairs(q, p.r)
     if i_idx.size:
         dx, dy = qx[i_idx] - qx[j_idx], qy[i_idx] - qy[j_idx]  # q_ij = q_i - q_j
         d = np.hypot(dx, dy)
@@ -225,14 +239,14 @@ def _evaluate(q: np.ndarray, q_tar: np.ndarray, v_tar: np.ndarray, obs: np.ndarr
     repelling = counts > 0
 
     # --- Section 3.1, vector form of eq. 10 to 14
-    at_x, at_y = q_tar[0] - qx, q_tar[1] - qy
+    at_x, at_y = q_tar[..., 0] - qx, q_tar[..., 1] - qy  # one target, or one per agent
     d_at = np.hypot(at_x, at_y)
     g_x, g_y = p.xi1 * at_x - push_x, p.xi1 * at_y - push_y  # down the gradient of U_att + U_rep
     g_norm = np.hypot(g_x, g_y)
     no_gradient = g_norm < _EPS
     g_norm = np.where(no_gradient, 1.0, g_norm)
     ex, ey = g_x / g_norm, g_y / g_norm  # e; e_perp = (-ey, ex)
-    vtx, vty = float(v_tar[0]), float(v_tar[1])
+    vtx, vty = (float(v_tar[0]), float(v_tar[1])) if v_tar.ndim == 1 else (v_tar[:, 0], v_tar[:, 1])
     # sum_k lambda_k v_obs_k . n_k, with lambda_k = mu_k |q_ao_k| / (xi1 |q_at|)
     lam_v = (push * (obs[:, 2] * nx + obs[:, 3] * ny)).sum(axis=1) / (p.xi1 * np.maximum(d_at, _EPS))
     along = np.abs(ex * vtx + ey * vty + p.xi1 * d_at - lam_v)
@@ -241,7 +255,7 @@ def _evaluate(q: np.ndarray, q_tar: np.ndarray, v_tar: np.ndarray, obs: np.ndarr
     u[:, 0] = along * ex - across * ey
     u[:, 1] = along * ey + across * ex
     if no_gradient.any():
-        u[no_gradient] = (vtx, vty)  # at the target with no obstacle push: match the target
+        u[no_gradient] = np.broadcast_to(v_tar, (n, 2))[no_gradient]  # at the target, no obstacle push: match it
 
     # --- Section 3.2, eq. 18
     if repelling.any():
@@ -271,8 +285,8 @@ def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
-def _close_pairs(q: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i, j), i < j, with |q_i - q_j| < r strictly: two (P,) int arrays."""
+def close_pairs(q: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), i < j, with |q_i - q_j| < r strictly (m): two (P,) int arrays."""
     n = q.shape[0]
     if n < 2:
         return _NO_PAIRS
@@ -329,7 +343,7 @@ def _far_field(q: np.ndarray, q_tar: np.ndarray, p: LawParams) -> np.ndarray:
     difference is taken on inputs scaled by an exact power of two so it cannot overflow.
     """
     scale = 2.0**-600
-    d = q_tar[None, :] * scale - q * scale
+    d = q_tar * scale - q * scale  # q_tar (2,) or one row per agent
     norm = np.hypot(d[:, 0], d[:, 1])
     ok = norm > 0
     out = np.zeros_like(q)

@@ -36,9 +36,12 @@ from scipy.optimize import linear_sum_assignment
 
 from guidance import lag, law
 
-__all__ = ["MODES", "SLOT_SPACING", "ModeResult", "assign_slots", "evaluate", "free_slots", "lattice_offsets", "options", "packing_bound"]
+__all__ = ["CLEARANCE_FLOOR", "MODES", "SEPARATION_FLOOR", "SLOT_SPACING", "ModeResult", "REASSIGN_S", "SlotAssigner", "assign_slots", "evaluate", "free_slots", "keep_apart",
+           "keep_clear",            "lattice_offsets", "options", "packing_bound"]
 
 MODES = ("paper", "comoving", "slots")
+REASSIGN_S = 1.0  # s: the slot assignment is solved again at most this often (SlotAssigner)
+HYSTERESIS = 0.5  # slot spacings: an agent's previous slot costs this much less (squared) in a new solve
 SLOT_SPACING = 1.1  # slot spacing in units of r: a little above r, so agents at their slots have no neighbour
 _NO_SATURATION = 1e300  # v_max that never saturates: the law's raw command
 _TINY_R = 1e-300  # neighbour radius under which no two distinct agents are neighbours
@@ -46,6 +49,10 @@ _NO_OBSTACLES = np.zeros((0, 5))
 _PAPER_PARAMS = law.LawParams()
 _DENSE_MAX = 250  # agents: up to this many, one dense assignment over all of them
 _SECTOR = 100  # above _DENSE_MAX: one dense assignment per angular sector of about this many agents
+CLEARANCE_FLOOR = 0.25  # the safety layer's floor on an agent's obstacle clearance, in units of rho0
+SEPARATION_FLOOR = 0.5  # the safety layer's floor on a pair's distance, in units of r
+_APART_RATE = 1.0  # 1/s: an agent may close on a neighbour at most this times the room above the floor
+_APART_PASSES = 10  # rounds of the pairwise cut, all pairs at once (an agent with several neighbours)
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,7 @@ class ModeResult:
     setpoints: (N, 2) float64 commanded velocity (m/s).
     branch:    (N,) int8, ``law.TRACKING`` (0) or ``law.REPELLING`` (1): the branch the agent used
                (for comoving and slots, repelling means the comoving repelling command).
-    slot:      (N,) int64, the slot index each agent tracks (mode slots), else -1.
+    slot:      (N,) int64, the slot (lattice index, :func:`free_slots`) each agent tracks (mode slots), else -1.
     slot_pos:  (N, 2) the slot positions (mode slots), else None.
     law:       the paper law's branch, neighbour counts and obstacle flags on the same inputs
                (its setpoints and saturated flags are the mode's).
@@ -81,6 +88,8 @@ def evaluate(
     slot_spacing: float = SLOT_SPACING,
     lag_s: float | None = None,
     accel_mps2: float | None = None,
+    previous: np.ndarray | None = None,
+    resolve: bool = True,
     checked: bool = True,
 ) -> ModeResult:
     """The setpoints of every agent under ``mode``; inputs as :func:`guidance.law.evaluate`.
@@ -88,8 +97,12 @@ def evaluate(
     ``lag_s`` and ``accel_mps2`` (both or neither): the lag-aware option, :func:`guidance.lag.brake_cap`
     on the mode's commands (margins 0.5 r to the six nearest neighbours, 0.25 rho0 to obstacles), then
     saturated at ``v_max`` again.
+
+    ``previous`` (N,) and ``resolve``: mode slots, each agent's slot at the last tick (-1 none)
+    and whether the assignment may be solved again (:class:`SlotAssigner`); None: solved afresh.
     """
-    res = _evaluate_mode(positions, target_pos, target_vel, obstacles, params, mode, slot_spacing, checked)
+    res = _evaluate_mode(positions, target_pos, target_vel, obstacles, params, mode, slot_spacing, previous, resolve,
+                         checked)
     if lag_s is None and accel_mps2 is None:
         return res
     if lag_s is None or accel_mps2 is None:
@@ -110,7 +123,8 @@ def options(spec: object) -> dict[str, float | None]:
 
 
 def _evaluate_mode(positions: np.ndarray, target_pos: np.ndarray, target_vel: np.ndarray, obstacles: np.ndarray,
-                   params: law.LawParams, mode: str, slot_spacing: float, checked: bool) -> ModeResult:
+                   params: law.LawParams, mode: str, slot_spacing: float, previous: np.ndarray | None,
+                   resolve: bool, checked: bool) -> ModeResult:
     if mode not in MODES:
         raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
     if checked:
@@ -125,15 +139,22 @@ def _evaluate_mode(positions: np.ndarray, target_pos: np.ndarray, target_vel: np
     repelling = raw.branch == law.REPELLING
     u = raw.setpoints.copy()
     u[repelling] += target_vel  # 3.2 in the target's frame
+    if repelling.any():
+        safe = keep_apart(keep_clear(u, positions, obstacles, CLEARANCE_FLOOR * params.rho0), positions, params.r)
+        u[repelling] = safe[repelling]
     slot = np.full(n, -1, dtype=np.int64)
     slot_pos = None
     if mode == "slots" and n:
-        offsets = free_slots(n, slot_spacing * params.r, target_pos, obstacles, params.rho0)
-        slot = assign_slots(positions - target_pos, offsets)
-        slot_pos = target_pos + offsets[slot]
+        offsets, index = free_slots(n, slot_spacing * params.r, target_pos, obstacles, params.rho0)
+        prev_col = None
+        if previous is not None:  # lattice indices to columns of offsets (-1: not among this tick's slots)
+            where = {k: c for c, k in enumerate(index.tolist())}
+            prev_col = np.fromiter((where.get(k, -1) for k in np.asarray(previous).tolist()), dtype=np.int64, count=n)
+        col = assign_slots(positions - target_pos, offsets, prev_col, resolve)
+        slot, slot_pos = index[col], target_pos + offsets[col]
         track = ~repelling
         if track.any():
-            u[track] = _track_slots(positions[track], slot_pos[track], target_pos, target_vel, obstacles, params)
+            u[track] = _track_slots(positions[track], slot_pos[track], target_vel, obstacles, params)
     with np.errstate(over="ignore", invalid="ignore"):
         speed = np.hypot(u[:, 0], u[:, 1])
         saturated = speed > params.v_max
@@ -146,23 +167,66 @@ def _evaluate_mode(positions: np.ndarray, target_pos: np.ndarray, target_vel: np
     return ModeResult(u, raw.branch, slot, slot_pos, result, mode)
 
 
-def _track_slots(q: np.ndarray, slots: np.ndarray, target_pos: np.ndarray, target_vel: np.ndarray,
-                 obstacles: np.ndarray, p: law.LawParams) -> np.ndarray:
+def _track_slots(q: np.ndarray, slots: np.ndarray, target_vel: np.ndarray, obstacles: np.ndarray,
+                 p: law.LawParams) -> np.ndarray:
     """Law 3.1 (unsaturated) for each agent with its own slot as the target, moving with the target.
 
-    Agents outside every obstacle's influence band: one call of the law on the positions
-    shifted by their slot's offset, no obstacles (the tracking branch depends only on
-    q - q_tar and v_tar there). Agents inside a band (few): one call each, with the obstacles.
+    One call of the law with a target per agent, the obstacles included and no neighbours
+    (``r`` below any distance): the tracking branch for every agent.
     """
     p_track = dataclasses.replace(p, v_max=_NO_SATURATION, r=_TINY_R)
-    shifted = q - (slots - target_pos)
-    u = law.evaluate(shifted, target_pos, target_vel, _NO_OBSTACLES, p_track, checked=False).setpoints
-    if obstacles.shape[0]:
-        clearance = np.hypot(q[:, None, 0] - obstacles[None, :, 0], q[:, None, 1] - obstacles[None, :, 1]) - obstacles[None, :, 4]
-        near = np.flatnonzero((np.maximum(clearance, p.rho_min) <= p.rho0).any(axis=1))
-        for i in near.tolist():
-            u[i] = law.evaluate(q[i:i + 1], slots[i], target_vel, obstacles, p_track, checked=False).setpoints[0]
-    return u
+    return law.evaluate(q, slots, target_vel, obstacles, p_track, checked=False).setpoints
+
+
+def keep_apart(u: np.ndarray, q: np.ndarray, r: float) -> np.ndarray:
+    """The safety layer's pairwise cut: no pair closer than r closes faster than its room allows.
+
+    For every pair closer than ``r`` (m), with n the unit vector from i to j, the rate at which
+    the pair closes, ``(u_i - u_j) . n``, is cut down to ``2 * _APART_RATE * (d - SEPARATION_FLOOR * r)``
+    (negative below the floor: they must part), half on each agent. It is a relative speed, so
+    the cut is the same in every frame (the target's included), and it makes room: the agent
+    in front is pushed on as much as the one behind is held back, so a push travels through a
+    packed group instead of pressing two agents together. Why: the obstacle push of eq. 18 is
+    not bounded while a neighbour's repulsion between 0.4 r and r is weak, so an agent driven
+    by an obstacle came within 0.38 r of a neighbour (swarm-200). Up to ``_APART_PASSES`` rounds,
+    every pair cut at once, settle agents with several neighbours. Returns a new (N, 2) array.
+    """
+    i, j = law.close_pairs(q, r)
+    out = np.array(u, dtype=np.float64, copy=True)
+    if i.size == 0:
+        return out
+    rel = q[j] - q[i]
+    d = np.hypot(rel[:, 0], rel[:, 1])
+    ok = d > 0
+    i, j, rel, d = i[ok], j[ok], rel[ok], d[ok]
+    n = rel / d[:, None]
+    limit = 2.0 * _APART_RATE * (d - SEPARATION_FLOOR * r)
+    size = out.shape[0]
+    for _ in range(_APART_PASSES):
+        closing = ((out[i] - out[j]) * n).sum(axis=1)
+        cut = np.maximum(closing - limit, 0.0)
+        if not cut.any():
+            break
+        half = 0.5 * cut
+        for c in (0, 1):  # bincount: the per-agent sums of np.add.at, several times faster
+            w = half * n[:, c]
+            out[:, c] += np.bincount(j, w, size) - np.bincount(i, w, size)
+    return out
+
+
+def keep_clear(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, floor_m: float) -> np.ndarray:
+    """The safety layer's obstacle cut: no agent closes on an obstacle faster than its room above ``floor_m``.
+
+    Per (agent, obstacle) with clearance c (m), the agent's speed toward the obstacle's centre
+    relative to the obstacle, ``(u - v_obs) . n``, is cut down to ``_APART_RATE * (c - floor_m)``.
+    Applied before :func:`keep_apart`, which then passes a push on to the neighbours in the way.
+    """
+    out = np.array(u, dtype=np.float64, copy=True)
+    for ob in obstacles:
+        d, n, ok = lag.unit_towards(ob[None, 0:2] - q)
+        own = n[:, 0] * ob[2] + n[:, 1] * ob[3]  # the obstacle's own speed along n
+        out = lag.cap_along(out, n, np.where(ok, _APART_RATE * (d - ob[4] - floor_m) + own, np.inf))
+    return out
 
 
 @functools.lru_cache(maxsize=32)
@@ -190,25 +254,27 @@ def lattice_offsets(n: int, spacing: float) -> np.ndarray:
     return _lattice(int(n), float(spacing))
 
 
-def free_slots(n: int, spacing: float, target_pos: np.ndarray, obstacles: np.ndarray, band: float) -> np.ndarray:
-    """(n, 2): the n lattice slots nearest the target whose clearance to every obstacle exceeds ``band`` (m).
+def free_slots(n: int, spacing: float, target_pos: np.ndarray, obstacles: np.ndarray,
+               band: float) -> tuple[np.ndarray, np.ndarray]:
+    """The n lattice slots nearest the target whose clearance to every obstacle exceeds ``band`` (m).
 
+    Returns their offsets from the target (n, 2) and their lattice indices (n,) (the slot
+    numbers: index k is ``lattice_offsets(k + 1, spacing)[k]``, the same slot at every tick).
     A slot inside an obstacle's influence band would press its agent against the obstacle
     and its neighbours; the next lattice points outside take its place.
     """
     if obstacles.shape[0] == 0:
-        return lattice_offsets(n, spacing)
+        return lattice_offsets(n, spacing), np.arange(n)
     extra = 0
     for _ in range(8):  # bounded: each round only adds the slots the last round found blocked
         pts = lattice_offsets(n + extra, spacing)
         at = target_pos + pts
         clear = np.hypot(at[:, None, 0] - obstacles[None, :, 0], at[:, None, 1] - obstacles[None, :, 1]) - obstacles[None, :, 4]
-        free = ~(clear <= band).any(axis=1)
-        got = int(np.count_nonzero(free))
-        if got >= n:
-            return pts[free][:n]
-        extra += n - got
-    return lattice_offsets(n, spacing)  # obstacles cover the whole neighbourhood: the plain lattice
+        free = np.flatnonzero(~(clear <= band).any(axis=1))
+        if free.size >= n:
+            return pts[free[:n]], free[:n]
+        extra += n - free.size
+    return lattice_offsets(n, spacing), np.arange(n)  # obstacles cover the whole neighbourhood: the plain lattice
 
 
 def packing_bound(n: int, r: float) -> float:
@@ -223,19 +289,36 @@ def packing_bound(n: int, r: float) -> float:
     return float(np.hypot(pts[:, 0], pts[:, 1]).mean())
 
 
-def assign_slots(rel: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Slot index per agent minimising the sum of squared distances (agents rel to the target, slots offsets).
+def assign_slots(rel: np.ndarray, offsets: np.ndarray, previous: np.ndarray | None = None,
+                 resolve: bool = True) -> np.ndarray:
+    """Column of ``offsets`` per agent minimising the sum of squared distances (agents rel to the target).
+
+    ``previous``: (N,) each agent's column at the last tick, -1 for none. With ``resolve``
+    False and every agent holding a distinct previous column, that assignment is kept as it
+    is (the re-assignment rate is bounded by the caller, :class:`SlotAssigner`). Else the
+    assignment is solved again, each agent's previous column ``HYSTERESIS`` slot spacings
+    cheaper (squared), so that it changes only for a clear gain.
 
     Dense :func:`linear_sum_assignment` up to ``_DENSE_MAX`` agents. Above, agents and slots
-    are each sorted by bearing from the target and cut into equal-count angular sectors of
-    about ``_SECTOR``; sector k's agents are assigned to sector k's slots, densely. That is
-    the same minimum-cost problem restricted to each sector (near-optimal, not optimal), at a
-    cost linear in N. Deterministic for the same inputs in the same order.
+    are each sorted by bearing and cut into equal-count angular sectors of about ``_SECTOR``;
+    sector k's agents are assigned to sector k's slots, densely. That is the same minimum-cost
+    problem restricted to each sector (near-optimal, not optimal), at a cost linear in N.
+    Deterministic for the same inputs in the same order.
     """
     n = rel.shape[0]
+    if previous is not None:
+        previous = np.asarray(previous, dtype=np.int64)
+        held = (previous >= 0) & (previous < n)
+        if not resolve and held.all() and np.unique(previous).size == n:
+            return previous.copy()
+        step = float(np.min(np.hypot(offsets[1:, 0] - offsets[0, 0], offsets[1:, 1] - offsets[0, 1]))) if n > 1 else 0.0
+        bonus = (HYSTERESIS * step) ** 2
+    else:
+        held, bonus = np.zeros(n, dtype=bool), 0.0
+        previous = np.full(n, -1, dtype=np.int64)
     out = np.empty(n, dtype=np.int64)
     if n <= _DENSE_MAX:
-        _assign_dense(rel, offsets, np.arange(n), np.arange(n), out)
+        _assign_dense(rel, offsets, np.arange(n), np.arange(n), out, previous, held, bonus)
         return out
     blocks = -(-n // _SECTOR)
     # Sectors by bearing about each set's own centroid: a translation of the target (or of the
@@ -244,12 +327,48 @@ def assign_slots(rel: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     a_order = np.lexsort((np.arange(n), np.arctan2(ra[:, 1], ra[:, 0])))
     s_order = np.lexsort((np.arange(n), np.arctan2(so[:, 1], so[:, 0])))
     for a_idx, s_idx in zip(np.array_split(a_order, blocks), np.array_split(s_order, blocks)):
-        _assign_dense(rel, offsets, a_idx, s_idx, out)
+        _assign_dense(rel, offsets, a_idx, s_idx, out, previous, held, bonus)
     return out
 
 
+class SlotAssigner:
+    """The slot assignment kept across ticks by whoever runs mode "slots" (the daemon, simulate).
+
+    Slots are lattice indices (:func:`free_slots`), so a slot is the same lattice point from
+    one tick to the next. At most every ``period_s`` (s) the assignment is solved again (with
+    hysteresis, :func:`assign_slots`); in between each agent keeps its slot unless the
+    assignment became invalid (an agent new, gone or without a slot, a slot blocked by an
+    obstacle), which forces a solve. :meth:`before` gives the two inputs :func:`evaluate` takes
+    for it (``previous``, ``resolve``), which the daemon also records for ``check``; the result
+    is a pure function of them and the tick's inputs.
+    """
+
+    def __init__(self, period_s: float = REASSIGN_S) -> None:
+        self.period_s = float(period_s)
+        self._slot: dict[int, int] = {}
+        self._solved_at: float | None = None
+
+    def before(self, ids: list[int] | np.ndarray, t: float) -> tuple[np.ndarray, bool]:
+        """(previous slot per agent in ``ids`` order, -1 for none; whether a solve is due at ``t`` s)."""
+        ids = np.asarray(ids, dtype=np.int64).tolist()
+        previous = np.fromiter((self._slot.get(i, -1) for i in ids), dtype=np.int64, count=len(ids))
+        due = self._solved_at is None or not (0.0 <= t - self._solved_at < self.period_s)
+        return previous, due
+
+    def after(self, ids: list[int] | np.ndarray, slot: np.ndarray, resolved: bool, t: float) -> None:
+        """Keep the slots just used (``ModeResult.slot``); ``resolved``: the solve :meth:`before` said was due."""
+        self._slot = dict(zip(np.asarray(ids, dtype=np.int64).tolist(), np.asarray(slot).tolist()))
+        if resolved:
+            self._solved_at = float(t)
+
+
 def _assign_dense(rel: np.ndarray, offsets: np.ndarray, a_idx: np.ndarray, s_idx: np.ndarray,
-                  out: np.ndarray) -> None:
+                  out: np.ndarray, previous: np.ndarray, held: np.ndarray, bonus: float) -> None:
     d = rel[a_idx, None, :] - offsets[None, s_idx, :]
-    rows, cols = linear_sum_assignment(d[..., 0] ** 2 + d[..., 1] ** 2)
+    cost = d[..., 0] ** 2 + d[..., 1] ** 2
+    if bonus > 0.0:
+        keep = previous[a_idx][:, None] == s_idx[None, :]
+        keep &= held[a_idx][:, None]
+        cost = np.where(keep, cost - bonus, cost)
+    rows, cols = linear_sum_assignment(cost)
     out[a_idx[rows]] = s_idx[cols]

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from guidance.contracts.mavcodec import param_int
+
 __all__ = ["Mode", "Flavour", "PX4", "ARDUPILOT", "FLAVOURS", "Param", "MAV_RESULT", "arm_refusal_texts",
            "PREARM_DISPLAY_S", "SEVERITY_CRITICAL", "SEVERITY_INFO"]
 
@@ -174,11 +176,11 @@ def decode_set_mode(flavour: int, p1: float, p2: float, p3: float) -> tuple[str,
     Behaviour names: "hold", "external", "takeoff", "land", "rtl", "idle", "mission"
     (PX4 AUTO.MISSION: refused, no mission), "unsupported".
     """
-    if not (int(p1) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+    if not (param_int(p1, 0) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
         return None
-    main = int(p2) if math.isfinite(p2) else -1
+    main = param_int(p2)
     if flavour == 0:
-        sub = int(p3) if math.isfinite(p3) else 0
+        sub = param_int(p3, 0)
         if main == PX4_MAIN_OFFBOARD:
             return "external", main
         if main in (PX4_MAIN_POSCTL, PX4_MAIN_ALTCTL, PX4_MAIN_MANUAL):

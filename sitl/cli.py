@@ -24,6 +24,7 @@ from guidance.contracts.scenario import (
 )
 from guidance.runtime.signals import stop_on_signals
 from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
+from guidance.runtime.zenoh_session import open_session as open_zenoh_session
 
 if TYPE_CHECKING:
     import zenoh
@@ -81,7 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "else the flavour's measured default: PX4 2 s, ArduPilot 30 s)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="flavour of every vehicle (default: the scenario's)")
     p.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing key (64 hex chars): sign everything, "
-                                                       "reject unsigned commands and setpoints")
+                                                       "refuse everything unsigned but RADIO_STATUS/RADIO, and "
+                                                       "replayed or stale signed packets (counted; docs/sitl.md)")
     world = p.add_mutually_exclusive_group()
     world.add_argument("--no-world", action="store_true", help="do not publish the target and obstacles on Zenoh")
     world.add_argument("--world-only", action="store_true",
@@ -164,9 +166,7 @@ def world_link(args: argparse.Namespace, scenario: Scenario, speed_up: float) ->
         cfg.insert_json5("connect/timeout_ms", str(WORLD_ATTEMPT_TIMEOUT_MS))
 
     def open_session() -> zenoh.Session:
-        import zenoh
-
-        return zenoh.open(cfg)
+        return open_zenoh_session(cfg)  # a refusal says why in one line (a TLS profile's certificate, password)
 
     def make_world(session: zenoh.Session) -> World:
         return World(scenario, session, hold_until_flying=args.hold_until_flying, speed_up=speed_up)

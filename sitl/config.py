@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guidance.contracts.frames import GeoOrigin
+from guidance.contracts.mavcodec import parse_signing_key
 from guidance.contracts.scenario import FLAVOUR_KINEMATICS, Scenario, ScenarioError, SitlFault
 from sitl.autopilot import FLAVOURS
 
@@ -21,12 +22,9 @@ def sysid_for(sysid_base: int, i: int) -> int:
 def parse_key(text: str, where: str = "signing key") -> bytes:
     """A MAVLink 2 signing key from 64 hex characters; ScenarioError naming ``where`` otherwise."""
     try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise ScenarioError(f"{where}: signing key: expected 64 hex characters (32 bytes)")
-    return key
+        return parse_signing_key(text)
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: signing key: {exc}") from None
 
 
 @dataclass

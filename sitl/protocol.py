@@ -12,11 +12,11 @@ from typing import Callable
 
 import numpy as np
 
-from guidance.contracts.mavcodec import Packet, msg_type
+from guidance.contracts.mavcodec import Packet, msg_type, param_int
 from sitl import autopilot as ap
 from sitl.autopilot import MAV_RESULT, Mode
 from sitl.config import SitlConfig
-from sitl.fleet import PARAM_KEYS, SP_NONE, SP_POS, SP_POSVEL, SP_VEL, Fleet
+from sitl.fleet import PARAM_KEYS, SP_NONE, SP_POS, SP_POSVEL, SP_VEL, YAW_RATE_MAX, Fleet
 from sitl.telemetry import AP_STREAM_GROUPS, STREAM_OF_MSG, Telemetry
 from sitl.transport import Transport
 from sitl.vehicles import Vehicles
@@ -44,6 +44,11 @@ ACCEPTED_MASKS = {  # (frame, mask & 0x3FF) -> setpoint kind; everything else is
 }
 # Parameters whose SI value must be above zero (PARAM_SET of 0 or less keeps the old value).
 _POSITIVE = frozenset({"speed_max", "accel_max", "climb_rate", "land_speed", "setpoint_timeout"})
+# Upper bounds of the SI values (PARAM_SET and DO_CHANGE_SPEED beyond them keep the old value):
+# physical bounds well above any multicopter's (the stand-in's default speed limit is 12 m/s), so
+# that no hostile value can fling a vehicle beyond what the telemetry's int32 fields hold.
+_SI_MAX = {"speed_max": 50.0, "accel_max": 100.0, "climb_rate": 20.0, "land_speed": 20.0, "takeoff_alt": 1.0e4,
+           "rtl_alt": 1.0e4}
 
 
 class MAV_CMD(IntEnum):  # noqa: N801 (MAVLink's own name)
@@ -217,6 +222,9 @@ class MavlinkProtocol:
             f.sp_pos[j] = f.home[j] + np.stack((a["x"], a["y"], a["z"]), axis=1).astype(np.float64)[hp]
         yaw, rate = a["yaw"].astype(np.float64), a["yaw_rate"].astype(np.float64)
         f.sp_yaw[idx] = np.where(((mask & MASK_YAW_IGNORE) == 0) & np.isfinite(yaw), yaw, np.nan)
+        # A yaw rate is bounded to the rate the fleet turns toward a commanded yaw (a hostile 1e38 rad/s
+        # would spin the heading to noise).
+        rate = np.minimum(np.maximum(rate, -YAW_RATE_MAX), YAW_RATE_MAX)
         f.sp_yaw_rate[idx] = np.where(((mask & MASK_YAW_RATE_IGNORE) == 0) & np.isfinite(rate), rate, np.nan)
         f.sp_time[idx] = self.v.now
 
@@ -277,7 +285,7 @@ class MavlinkProtocol:
                 return self._refuse(i), None
             f.arm(i, True, now)
             return MAV_RESULT.ACCEPTED, self._px4_text(i, ap.SEVERITY_INFO, "Armed by external command")
-        if f.in_air_one(i) and int(p[1]) != 21196:  # 21196: force
+        if f.in_air_one(i) and param_int(p[1]) != 21196:  # 21196: force
             if px4:  # Commander::disarm: not landed -> TRANSITION_DENIED -> TEMPORARILY_REJECTED
                 self.telemetry.statustext(i, ap.SEVERITY_CRITICAL, "Disarming denied: not landed")
                 return MAV_RESULT.TEMPORARILY_REJECTED, None
@@ -354,7 +362,7 @@ class MavlinkProtocol:
         return self.set_mode(i, p[0], p[1], p[2]), None
 
     def _request_message(self, i: int, link: int, p: tuple) -> Reply:
-        mid = int(p[0]) if math.isfinite(p[0]) else -1
+        mid = param_int(p[0])
         if not self.telemetry.can_send(mid):
             return MAV_RESULT.UNSUPPORTED, None
         if self.v.flavour_l[i] == 0 and not (self.v.has_fix[i] if mid == 242 else self.v.gps_ok[i] or mid not in (32, 33)):
@@ -367,7 +375,7 @@ class MavlinkProtocol:
         return MAV_RESULT.ACCEPTED, lambda: self.telemetry.autopilot_version(i, link)
 
     def _set_message_interval(self, i: int, link: int, p: tuple) -> Reply:
-        mid = int(p[0]) if math.isfinite(p[0]) else -1
+        mid = param_int(p[0])
         s = STREAM_OF_MSG.get(mid)
         if s is None:
             return (MAV_RESULT.DENIED if self.v.flavour_l[i] == 0 else MAV_RESULT.FAILED), None
@@ -384,15 +392,17 @@ class MavlinkProtocol:
         return MAV_RESULT.ACCEPTED, None
 
     def _get_message_interval(self, i: int, link: int, p: tuple) -> Reply:
-        mid = int(p[0]) if math.isfinite(p[0]) else -1
+        mid = param_int(p[0])
         s = STREAM_OF_MSG.get(mid)
+        if s is None and not 0 <= mid <= 0xFFFF:
+            return MAV_RESULT.DENIED, None  # not a message id MESSAGE_INTERVAL can name (uint16)
         iv = self.telemetry.interval[i, s] if s is not None else None
-        us = 0 if iv is None else (-1 if not math.isfinite(iv) else int(iv * 1e6))
+        us = 0 if iv is None else (-1 if not math.isfinite(iv) else min(int(iv * 1e6), 0x7FFFFFFF))
         return MAV_RESULT.ACCEPTED, lambda: self.out.emit(
             i, MT[244], MT[244].pack_kw(message_id=mid, interval_us=us), link)
 
     def _reboot_shutdown(self, i: int, link: int, p: tuple) -> Reply:
-        if int(p[0]) != 1:  # only "reboot the autopilot"
+        if param_int(p[0]) != 1:  # only "reboot the autopilot"
             return MAV_RESULT.UNSUPPORTED, None
         if self.fleet.armed[i]:
             return (MAV_RESULT.DENIED if self.v.flavour_l[i] == 0 else MAV_RESULT.FAILED), None
@@ -400,7 +410,7 @@ class MavlinkProtocol:
 
     def _change_speed(self, i: int, link: int, p: tuple) -> Reply:
         # p2 speed (m/s), -1 no change
-        if math.isfinite(p[1]) and p[1] > 0:
+        if math.isfinite(p[1]) and 0 < p[1] <= _SI_MAX["speed_max"]:
             self.fleet.params["speed_max"][i] = p[1]
             return MAV_RESULT.ACCEPTED, None
         return (MAV_RESULT.ACCEPTED if p[1] == -1 else MAV_RESULT.DENIED), None
@@ -435,7 +445,7 @@ class MavlinkProtocol:
             gps_ok = True  # ArduCopter: any mode while disarmed (Copter::set_mode, ignore_checks)
         if what == "unsupported":
             if px4:
-                if int(p2) == ap.PX4_MAIN_AUTO:  # an AUTO sub mode PX4 does not have
+                if param_int(p2) == ap.PX4_MAIN_AUTO:  # an AUTO sub mode PX4 does not have
                     self.telemetry.statustext(i, ap.SEVERITY_CRITICAL, "Unsupported auto mode")
                     return MAV_RESULT.TEMPORARILY_REJECTED
                 return MAV_RESULT.ACCEPTED  # an unknown main mode: nothing changes (Commander: NOT_CHANGED)
@@ -506,7 +516,8 @@ class MavlinkProtocol:
         if prm is None or not math.isfinite(value):
             return
         index = list(self.param_values[i]).index(name)
-        if prm.key and (value * prm.to_si < 0 or (prm.key in _POSITIVE and value <= 0)):
+        si = value * prm.to_si
+        if prm.key and (si < 0 or (prm.key in _POSITIVE and value <= 0) or si > _SI_MAX.get(prm.key, math.inf)):
             # out of range: the autopilot keeps the old value and reports it
             self._param_value(i, link, name, index)
             return

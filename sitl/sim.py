@@ -44,7 +44,9 @@ class Simulator:
         self.cfg = cfg
         self.n = cfg.count
         self.stats = {k: 0 for k in ("tx", "rx", "tx_dropped", "rx_dropped", "ignored_other_sysid", "rejected_setpoints",
-                                     "setpoints", "commands", "bad_signature", "unsigned_rejected", "send_errors",
+                                     "setpoints", "commands", "bad_signature", "replayed", "too_old",
+                                     "too_many_streams", "unknown_flags",
+                                     "unsigned_rejected", "unsigned_accepted", "malformed", "send_errors",
                                      "ticks", "late_ticks")}
         v = self.vehicles = Vehicles.from_config(cfg)
         params, si = initial_params(cfg)
@@ -177,4 +179,11 @@ class Simulator:
         return (f"t={self.sim_now:7.1f}s rtf={self.rtf():.3f} armed {int(f.armed.sum())}/{self.n} "
                 f"in-air {int(f.in_air().sum())} ext {ext} rx {self.stats['rx']} tx {self.stats['tx']} "
                 f"setpoints {self.stats['setpoints']} rejected {self.stats['rejected_setpoints']} "
-                f"late-ticks {self.stats['late_ticks']}")
+                f"late-ticks {self.stats['late_ticks']} malformed {self.stats['malformed']}"
+                + (self._signing_summary() if self.cfg.signing_key else ""))
+
+    def _signing_summary(self) -> str:
+        st = self.stats
+        return (f" signed: unsigned-rejected {st['unsigned_rejected']} unsigned-accepted {st['unsigned_accepted']} "
+                f"bad-signature {st['bad_signature']} replayed {st['replayed']} too-old {st['too_old']} "
+                f"too-many-streams {st['too_many_streams']}")

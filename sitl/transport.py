@@ -22,25 +22,27 @@ from guidance.contracts.mavcodec import (
     CRC_BYTES,
     MsgType,
     Packet,
+    ParseStats,
+    SignatureCheck,
     Signer,
     checksum,
     crc16,
     frame,
     msg_type,
     parse,
-    verify_signature,
 )
 from sitl.config import SitlConfig
 
-__all__ = ["MAX_DATAGRAM", "Receiver", "Tlog", "Transport", "split_stream"]
+__all__ = ["MAX_DATAGRAM", "Receiver", "Tlog", "Transport", "split_stream", "UNSIGNED_ACCEPTED"]
 
 log = logging.getLogger("sitl")
 
 MAX_DATAGRAM = 1400  # bytes of packets bundled into one UDP datagram (below an Ethernet MTU)
 _HDR = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after the start byte: len incompat compat seq sysid compid msgid
 _SPT_EXTRA = msg_type(84).extra_byte
-# Messages that need a valid signature when signing is on (the rest may be unsigned).
-SIGNED_ONLY = frozenset({76, 75, 84, 11, 23, 66})
+# With a key, the only messages taken unsigned: RADIO_STATUS and RADIO, ArduPilot's accept list
+# (libraries/GCS_MAVLink/GCS_Signing.cpp, accept_unsigned_callback: radios do not sign).
+UNSIGNED_ACCEPTED = frozenset({109, 166})
 TCP_OUT_MAX = 1 << 18  # bytes queued for a slow TCP client before whole chunks are dropped (a full serial buffer)
 
 
@@ -130,7 +132,10 @@ class Transport:
         self._delayed: list = []  # heap of (due wall, n, item)
         self._delay_seq = 0
         self._last_due: dict = {}
-        self._sig_streams: dict = {}
+        # One signing stream table per vehicle, shared by its links, as ArduPilot's (GCS_Signing.cpp:
+        # one table for every channel), so a packet accepted on one link cannot be replayed on the other.
+        self.signature_checks = [SignatureCheck(cfg.signing_key) for _ in range(n)] if cfg.signing_key else None
+        self.parse_stats = ParseStats()
         self.tlog = Tlog(cfg.tlog) if cfg.tlog else None
         self.sel: select.epoll | None = None
         self.socks: list[socket.socket] = []
@@ -187,8 +192,9 @@ class Transport:
                     self._fds[g.fileno()] = (g, (i, 1))
                 self.gcs_sock.append(g)
                 if cfg.signing_key:
-                    self.signers[0][i] = Signer(cfg.signing_key, 0)
-                    self.signers[1][i] = Signer(cfg.signing_key, 1)
+                    check = self.signature_checks[i]  # its signers take on the newest timestamp it accepts
+                    self.signers[0][i] = Signer(cfg.signing_key, 0, check)
+                    self.signers[1][i] = Signer(cfg.signing_key, 1, check)
             if self.tcp_port_base:
                 for i in range(self.n):
                     self.tcp_listen[i] = self._tcp_listener(bind_host, self.tcp_port_base + 10 * i, i)
@@ -470,27 +476,42 @@ class Transport:
             self._on_datagram(i, link, buf)
 
     def _on_datagram(self, i: int, link: int, buf: bytes) -> None:
-        key = self.cfg.signing_key
-        receiver = self.receiver
-        for pkt in parse(buf):
-            self.stats["rx"] += 1
+        """Every packet of one datagram (or one TCP frame) to the receiver, through the signature check.
+
+        Bytes that frame no packet (garbage, a bad CRC, a truncated or unknown packet) count
+        the datagram once as ``malformed``; with a key, an unsigned packet not in
+        UNSIGNED_ACCEPTED counts as ``unsigned_rejected``, a signed one failing the check by
+        its reason (``bad_signature``, ``replayed``, ``too_old``, ``too_many_streams``); a
+        packet with an unknown incompat flag counts as ``unknown_flags``. Signing streams are
+        kept per vehicle, shared by its links (ArduPilot's GCS_Signing.cpp: one table).
+        """
+        checks = self.signature_checks
+        check = checks[i] if checks is not None else None
+        receiver, stats, pstats = self.receiver, self.stats, self.parse_stats
+        garbage, dropped = pstats.garbage, pstats.unknown_flags
+        for pkt in parse(buf, pstats):
+            stats["rx"] += 1
             if self.tlog:
                 self.tlog.write(pkt.raw)
-            if key is not None:
+            if check is not None:
                 if pkt.signed:
-                    ok, link_id, ts = verify_signature(pkt, key)
-                    stream = (link, pkt.sysid, pkt.compid, link_id)
-                    if not ok or ts <= self._sig_streams.get((i,) + stream, -1):
-                        self.stats["bad_signature"] += 1
+                    why = check.check(pkt)
+                    if why is not None:
+                        stats[why] += 1
                         continue
-                    self._sig_streams[(i,) + stream] = ts
-                elif pkt.msgid in SIGNED_ONLY:
-                    self.stats["unsigned_rejected"] += 1
+                elif pkt.msgid in UNSIGNED_ACCEPTED:
+                    stats["unsigned_accepted"] += 1
+                else:
+                    stats["unsigned_rejected"] += 1
                     continue
             if pkt.msgid == 84:
                 receiver.on_setpoint(i, pkt.payload)
             else:
                 receiver.on_packet(i, link, pkt)
+        if pstats.unknown_flags != dropped:
+            stats["unknown_flags"] += pstats.unknown_flags - dropped
+        if pstats.garbage != garbage or not buf:  # bytes that framed no packet, or an empty datagram
+            stats["malformed"] += 1
 
     # ------------------------------------------------------------------ TCP (ArduPilot SITL's serving)
     # ArduPilot's SITL UARTDriver serves a TCP port per serial port and takes one connection
@@ -526,8 +547,11 @@ class Transport:
         buf = self._tcp_in[i]
         buf += data
         frames, used = split_stream(buf)
+        if used != sum(map(len, frames)):
+            self.stats["malformed"] += 1  # bytes skipped between frames
         del buf[:used]
         if len(buf) > 4096:  # a frame is at most 280 bytes: this is not MAVLink
+            self.stats["malformed"] += 1
             buf.clear()
         cfg = self.cfg
         for frm in frames:

@@ -58,6 +58,7 @@ class Telemetry:
 
     hb_rx: float = -math.inf
     hb_count: int = 0
+    msg_rx: float = -math.inf  # the last valid message from the vehicle (its sysid, CRC, signature), heartbeat or not
     autopilot: str = ""  # "px4" or "ardupilot" once a heartbeat is seen
     sysid: int = 0
     mode: str = ""
@@ -100,6 +101,11 @@ class Telemetry:
         return out
 
     @property
+    def last_rx(self) -> float:
+        """Monotonic time of the last valid message from the vehicle (a back end may fill only ``hb_rx``)."""
+        return max(self.hb_rx, self.msg_rx)
+
+    @property
     def external_mode(self) -> str:
         """The name of the external-control mode: GUIDED on ArduPilot, OFFBOARD on PX4."""
         return "GUIDED" if self.autopilot == "ardupilot" else "OFFBOARD"
@@ -140,6 +146,9 @@ class Link:
     def start_external(self) -> Pending: raise NotImplementedError
     def end_action(self, kind: str) -> Pending: raise NotImplementedError
     def send_velocity(self, vn: float, ve: float, vd: float) -> None: raise NotImplementedError
+    def set_setpoint_timeout(self, seconds: float) -> Pending:
+        """Set the vehicle's own setpoint-loss timeout (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT), s."""
+        return Pending.resolved(f"set the setpoint timeout ({self.name})", False, "UNSUPPORTED")
     def cancel_pending(self) -> None:
         """Forget commands still being resent: the bridge moved on (a late resend could undo the next step)."""
 

@@ -129,7 +129,8 @@ class MavsdkLink(Link):
 
                 t.sysid = system.get_system_id()
                 t.autopilot = "ardupilot" if system.autopilot_type() == Autopilot.ARDUPILOT else "px4"
-            t.hb_rx, t.hb_count = now, t.hb_count + 1
+            t.msg_rx = t.hb_rx = now  # MAVSDK's is_connected: a heartbeat within about 3 s
+            t.hb_count += 1
             mode = self._telemetry.flight_mode()
             t.mode, t.external = mode.name, mode.name == "OFFBOARD"
             t.armed = bool(self._telemetry.armed())
@@ -148,6 +149,7 @@ class MavsdkLink(Link):
             t.pos_rate_hz = self.rates.rate_hz
         if new and pos is not None:
             t.lat_deg, t.lon_deg, t.alt_amsl_m, t.rel_alt_m, t.pos_rx, t.pos_rx_wall = pos
+            t.msg_rx = max(t.msg_rx, t.pos_rx)  # a position shows the link is up, heartbeat or not
             t.vn, t.ve, t.vd = self._vel
             t.pos_count += 1
             if self.on_position:
@@ -179,6 +181,31 @@ class MavsdkLink(Link):
         if self._last_v is None:
             self.send_velocity(0.0, 0.0, 0.0)
         return self._call("offboard start", self._offboard.start_async)
+
+    def set_setpoint_timeout(self, seconds: float) -> Pending:
+        """COM_OF_LOSS_T (PX4) or GUID_TIMEOUT (ArduPilot) by MAVSDK's Param plugin, on a thread of its
+        own: the binding has only the blocking ``set_param_float``."""
+        name = "GUID_TIMEOUT" if self.telem.autopilot == "ardupilot" else "COM_OF_LOSS_T"
+        p = Pending(f"set {name}")
+        system = self._system
+        if system is None:
+            p.resolve(False, "NO_SYSTEM")
+            return p
+
+        def run() -> None:
+            from mavsdk.plugins.param import Param, ParamError
+
+            plugin = Param(system)
+            try:
+                plugin.set_param_float(name, float(seconds))
+                p.resolve(True, "SUCCESS")
+            except ParamError as exc:
+                p.resolve(False, exc.result.name)
+            finally:
+                plugin.destroy()
+
+        threading.Thread(target=run, name=f"mavsdk-param-{name}", daemon=True).start()
+        return p
 
     def end_action(self, kind: str) -> Pending:
         self._last_v = None

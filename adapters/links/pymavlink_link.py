@@ -21,7 +21,15 @@ from adapters.links.base import Link, Pending  # noqa: E402
 from adapters.links.rate import RateKeeper  # noqa: E402
 from adapters.links.tcp import TcpConnection  # noqa: E402
 from adapters.urls import LinkUrl  # noqa: E402
-from guidance.contracts.mavcodec import checksum, frame, msg_type, trim  # noqa: E402
+from guidance.contracts.mavcodec import (  # noqa: E402
+    SignatureCheck,
+    checksum,
+    frame,
+    msg_type,
+    sign,
+    signing_timestamp,
+    trim,
+)
 
 __all__ = ["PymavlinkLink", "TYPE_MASK_VELOCITY", "QUIET_STREAMS", "px4_custom_mode", "result_name"]
 
@@ -102,6 +110,11 @@ class PymavlinkLink(Link):
         self._base_mode = 0
         self._fast_out = self._fast_in = False
         self.skipped = 0  # packets not decoded (messages the bridge does not act on)
+        self.received = 0  # packets decoded: every valid one that is not skipped (of any sysid)
+        self.signature_refused: dict[str, int] = {}  # signed packets refused, by reason (SignatureCheck's)
+        self._sigcheck: SignatureCheck | None = None
+        self._signer = None  # frame()'s signer for the fast setpoint path: this link when signed
+        self._passed = False  # a packet of the datagram being read passed every check (its sender may be learned)
         self._text_chunks: dict[int, list[str]] = {}  # STATUSTEXT id -> chunks so far
 
     # ------------------------------------------------------------------ lifetime
@@ -115,12 +128,50 @@ class PymavlinkLink(Link):
         else:
             self.conn = mavutil.mavlink_connection(self.url.pymavlink(), **kw)
         if self.signing_key:
-            # Outgoing messages are signed; incoming ones must carry a valid signature.
+            # Outgoing messages are signed; incoming ones must carry a valid signature. The link id
+            # is pymavlink's: a per-process counter, 0 for the first signed link, 1 for the next, ...
             self.conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=None)
-        # The fast paths: unsigned MAVLink 2 only; reading datagrams ourselves needs UDP.
-        self._fast_out = not self.signing_key and float(mavutil.mavlink.WIRE_PROTOCOL_VERSION) == 2.0
+            # pymavlink's check_signature records a stream's timestamp before it checks the signature:
+            # one forged packet stamped 2^48 - 1 with the vehicle's ids would lock the vehicle out,
+            # and each forged one adds a stream. Checked signature first, on a bounded table, instead.
+            self._sigcheck = SignatureCheck(self.signing_key)
+            self.conn.mav.check_signature = self._check_signature
+            self._signer = self
+        # The fast paths: MAVLink 2; out, signed too (on pymavlink's signing state, see velocity_packet);
+        # in, UDP, where a datagram is read whole; signed, every packet the bridge acts on goes to
+        # pymavlink's parser, which verifies it (no direct GLOBAL_POSITION_INT decoding).
+        self._fast_out = float(mavutil.mavlink.WIRE_PROTOCOL_VERSION) == 2.0
         self._fast_in = self._fast_out and isinstance(self.conn, mavutil.mavudp)
+        self._gpi_direct = not self.signing_key
         self.is_open = True
+
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """pymavlink's ``MAVLink.check_signature`` (same call), by ``SignatureCheck``: signature first.
+
+        An accepted timestamp raises the link's own (what it signs with next), as pymavlink does.
+        """
+        why = self._sigcheck.check_raw(bytes(msgbuf), src_system, src_component)
+        if why is None:
+            signing = self.conn.mav.signing
+            if self._sigcheck.timestamp > signing.timestamp:
+                signing.timestamp = self._sigcheck.timestamp
+            return True
+        n = self.signature_refused.get(why, 0)
+        self.signature_refused[why] = n + 1
+        if not n:
+            hint = " (key mismatch?)" if why == "bad_signature" else ""
+            log.warning("%s: signed packets refused: %s%s (counted, logged once)", self.url, why, hint)
+        return False
+
+    def in_counts(self) -> dict[str, int]:
+        """What came in on this link, by fate (for the bridge's metrics): packets decoded
+        (``received``), not decoded (``skipped``), refused (``rejected``: bad CRC, cut short, another
+        system's, bad signature, ...) and, signed, refused by the signature check per reason
+        (``signature_<reason>``; pymavlink's ``badsig_count`` counts them all)."""
+        counts = {"received": self.received, "skipped": self.skipped, "rejected": self.telem.rejected}
+        for why, n in self.signature_refused.items():
+            counts[f"signature_{why}"] = n
+        return counts
 
     def close(self) -> None:
         if self.conn is not None:
@@ -146,6 +197,13 @@ class PymavlinkLink(Link):
     def pump(self) -> None:
         if self.conn is None:
             return
+        if self._sigcheck is not None:
+            # At least the wall clock: a restarted peer whose clock is ours must not find a link
+            # that has been quiet for over a minute "too old" as a new stream.
+            signing = self.conn.mav.signing
+            now = signing_timestamp()
+            if now > signing.timestamp:
+                signing.timestamp = now
         if self._fast_in:
             self._pump_udp()
             return
@@ -164,6 +222,7 @@ class PymavlinkLink(Link):
         conn = self.conn
         sock = conn.port
         wanted, skipped, quiet = _WANTED, 0, self.quiet_streams
+        learn = conn.udp_server
         for _ in range(1000):
             try:
                 data, addr = sock.recvfrom(65535)
@@ -172,31 +231,53 @@ class PymavlinkLink(Link):
             except OSError as exc:  # e.g. ECONNREFUSED on udpout before the peer listens
                 log.debug("%s: read failed: %s", self.url, exc)
                 break
-            if conn.udp_server:  # what mavudp.recv does: the address our writes go to
-                if addr not in conn.clients:
-                    conn.clients.add(addr)
-                conn.clients_last_alive[addr] = time.time()
             i, n = 0, len(data)
+            if not n:  # an empty datagram: no MAVLink peer sends one
+                self.telem.rejected += 1
+                continue
+            self._passed = False
+            gpi_direct = self._gpi_direct
             while i < n:
                 if data[i] != 0xFD or n - i < 12:  # MAVLink 1, or not a packet start: pymavlink's parser
                     self._parse_rest(data[i:])
+                    self._end_datagram()
                     break
                 plen = data[i + 1]
                 end = i + 12 + plen + (13 if data[i + 2] & 1 else 0)
-                if end > n:
-                    self._parse_rest(data[i:])
+                if end > n:  # a packet cut short: a datagram is whole or nothing, the rest never comes
+                    self.telem.rejected += 1
                     break
                 msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-                if msgid == _GPI_ID:
+                if msgid == _GPI_ID and gpi_direct:
                     self._gpi_packet(data, i, plen)
-                elif msgid in wanted:
+                elif msgid in wanted or msgid == _GPI_ID:
                     self._parse_rest(data[i:end])
                 else:
                     skipped += 1
                     if quiet and msgid in quiet:
                         self._quiet_seen.add(msgid)
                 i = end
+            if learn and self._passed:
+                # What mavudp.recv does (the address our writes go to), but only for a sender one of
+                # whose packets passed (CRC, the vehicle's system id, the signature): any datagram
+                # would otherwise add a destination for every setpoint, for good with udp_timeout 0.
+                if addr not in conn.clients:
+                    conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
         self.skipped += skipped
+
+    def _end_datagram(self) -> None:
+        """Drop what pymavlink's parser still holds at the end of a datagram (a packet cut short), counted.
+
+        Over UDP the rest of a packet never comes in the next datagram; kept, those bytes would
+        swallow the start of the next, good, datagram.
+        """
+        mav = self.conn.mav
+        if mav.buf_len() > 0:
+            self.telem.rejected += 1
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
     def _parse_rest(self, chunk: bytes) -> None:
         mav = self.conn.mav
@@ -214,10 +295,17 @@ class PymavlinkLink(Link):
         if int.from_bytes(data[body_end:body_end + 2], "little") != checksum(_GPI, data[i + 1:body_end]):
             self.telem.rejected += 1  # what pymavlink reports as BAD_DATA
             return
+        if data[i + 2] & 0xFE:  # an incompat flag other than "signed": dropped, as pymavlink's parser does
+            self.telem.rejected += 1
+            return
         src = data[i + 5]
         t = self.telem
+        self.received += 1
         if t.sysid == 0 or src != t.sysid:
+            t.rejected += t.sysid != 0
             return
+        self._passed = True
+        t.msg_rx = time.monotonic()  # any valid message shows the link is up
         self._position(*_GPI.unpack(data[i + 10:body_end]))  # zero-pads what MAVLink 2 trimmed
 
     def _position(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int, vx: int, vy: int, vz: int,
@@ -242,6 +330,7 @@ class PymavlinkLink(Link):
             return
         src = msg.get_srcSystem()
         t = self.telem
+        self.received += 1
         if kind == "HEARTBEAT":
             if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return
@@ -253,8 +342,10 @@ class PymavlinkLink(Link):
             if src != t.sysid:
                 t.rejected += 1
                 return
+            self._passed = True
             now = time.monotonic()
-            t.hb_rx, t.hb_count = now, t.hb_count + 1
+            t.msg_rx = t.hb_rx = now
+            t.hb_count += 1
             t.autopilot = "ardupilot" if msg.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
             t.armed = bool(msg.base_mode & ARMED_FLAG)
             self._base_mode = msg.base_mode
@@ -265,7 +356,10 @@ class PymavlinkLink(Link):
                 t.external = msg.custom_mode == AP_GUIDED
             return
         if t.sysid == 0 or src != t.sysid:
+            t.rejected += t.sysid != 0  # another system's message on this link
             return
+        self._passed = True
+        t.msg_rx = time.monotonic()
         if kind == "GLOBAL_POSITION_INT":
             self._position(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz)
         elif kind == "COMMAND_ACK":
@@ -434,6 +528,10 @@ class PymavlinkLink(Link):
             return self.command("set GUIDED", mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, AP_GUIDED, 0)
         return self.command("set OFFBOARD", mavlink.MAV_CMD_DO_SET_MODE, self._armed_flag(), PX4_MAIN_OFFBOARD, 0)
 
+    def set_setpoint_timeout(self, seconds: float) -> Pending:
+        """PARAM_SET of PX4's COM_OF_LOSS_T or ArduPilot's GUID_TIMEOUT (float, s), confirmed by its echo."""
+        return self.set_param("GUID_TIMEOUT" if self.telem.autopilot == "ardupilot" else "COM_OF_LOSS_T", seconds)
+
     def end_action(self, kind: str) -> Pending:
         ap = self.telem.autopilot == "ardupilot"
         if kind == "hold":
@@ -460,14 +558,23 @@ class PymavlinkLink(Link):
         self.setpoints_sent += 1
 
     def velocity_packet(self, boot_ms: int, vn: float, ve: float, vd: float) -> bytes:
-        """The unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED pymavlink would pack now (same seq, ids, bytes).
+        """The MAVLink 2 SET_POSITION_TARGET_LOCAL_NED pymavlink would pack now (same seq, ids, bytes).
 
         boot_ms: ms since the link opened; vn, ve, vd: the vehicle's local NED velocity, m/s.
+        On a signed link it is signed as pymavlink signs: its link id, and its timestamp, which
+        then counts on by one (``MAVLink_message.sign_packet``), so the two paths share one stream.
         """
         mav = self.conn.mav
         payload = _spt_pack(boot_ms, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0, TYPE_MASK_VELOCITY,
                             self.telem.sysid, self._compid, FRAME_LOCAL_NED)
-        return frame(_SPT, trim(payload), mav.seq, mav.srcSystem, mav.srcComponent)
+        return frame(_SPT, trim(payload), mav.seq, mav.srcSystem, mav.srcComponent, self._signer)
+
+    def signature(self, packet: bytes) -> bytes:
+        """The signature of a packet on pymavlink's signing state (``frame``'s signer interface)."""
+        signing = self.conn.mav.signing
+        ts = signing.timestamp
+        signing.timestamp = ts + 1
+        return sign(packet, signing.secret_key, signing.link_id, ts)
 
     def _write(self, buf: bytes) -> None:
         """What ``MAVLink.send`` does after packing: write, then the sequence and the counters."""

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "summary": ("guidance.app.offline", "print the summary of a run log"),
     "scenarios": ("guidance.app.offline", "list the shipped scenarios"),
     "router": ("guidance.app.router", "run a Zenoh router in this process (the parts connect to it)"),
+    "certs": ("guidance.app.certs", "generate the secure profile: a CA, one certificate per part, Zenoh configs"),
     "up": ("guidance.app.up", "run the whole stack locally: stand-in, bridge, world, daemon, recorder"),
     "sitl": ("sitl.cli", "simulate the scenario's vehicles as MAVLink systems on UDP (PX4 / ArduPilot stand-in)"),
     "bridge": ("adapters.cli", "bridge the scenario's vehicles (MAVLink) to the swarm (Zenoh)"),
@@ -72,6 +73,28 @@ def setup_logging(verbose: int, quiet: bool) -> None:
     """Root logging to stderr: INFO by default, DEBUG with -vv, WARNING with -q."""
     level = logging.WARNING if quiet else logging.DEBUG if verbose > 1 else logging.INFO
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def run() -> None:
+    """The ``swarm-guidance`` and ``python -m guidance`` entry point: :func:`main`, then exit.
+
+    A process that opened a Zenoh session exits without the interpreter's finalization, once
+    its command has closed what it opened and the output is flushed. On Python < 3.14 a thread
+    that takes the GIL during finalization is ended by ``pthread_exit``; Zenoh's own (Rust)
+    threads still dropping a Python callback then abort the process with glibc's "FATAL:
+    exception not rethrown" (exit 134) after a clean stop (seen at the stand-in's exit; CPython
+    gh-87135, PyO3 #4874).
+    """
+    code = main()
+    if "zenoh" not in sys.modules:
+        sys.exit(code)
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said
+            pass
+    os._exit(code)
 
 
 def main(argv: list[str] | None = None) -> int:

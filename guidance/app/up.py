@@ -41,7 +41,7 @@ from guidance.contracts.scenario import (
 from guidance.runtime.ports import free_tcp_port, free_udp_base
 from guidance.runtime.processes import ChildProcess, cli_argv
 from guidance.runtime.signals import stop_on_signals
-from guidance.runtime.zenoh_session import router_config
+from guidance.runtime.zenoh_session import build_config, open_session, router_config
 
 log = logging.getLogger("guidance.up")
 
@@ -88,6 +88,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gcs-port", type=int, metavar="P",
                    help="the stand-in also sends every vehicle's MAVLink to UDP 127.0.0.1:P, for QGroundControl "
                         "or MAVProxy (e.g. 14550; --vehicles sitl)")
+    p.add_argument("--signing-key", metavar="HEX",
+                   help="run every MAVLink link signed (MAVLink 2 signing, 64 hex characters): the stand-in and "
+                        "the bridge get the key; unsigned commands and setpoints are refused; --vehicles sitl only (docs/up.md)")
+    p.add_argument("--secure", action="store_true",
+                   help="the whole stack over mutual TLS with user/password and default-deny access control, each "
+                        "part its own identity (the scenario's [security]; certificates made in the run directory "
+                        "unless [security] certs names a `swarm-guidance certs` directory; docs/security.md)")
     p.set_defaults(func=cmd_up)
 
 
@@ -102,7 +109,8 @@ class LocalStack:
     def __init__(self, sc: Scenario, out_dir: Path, autopilot: str | None = None, backend: str | None = None,
                  speed_up: float | None = None, record: bool = True, vehicles: str = "sitl",
                  sitl_bin: str | None = None, sitl_defaults: str | None = None,
-                 sitl_tcp_base: int | None = None, gcs_port: int | None = None) -> None:
+                 sitl_tcp_base: int | None = None, gcs_port: int | None = None,
+                 signing_key: str | None = None, secure: bool | None = None) -> None:
         if vehicles not in VEHICLE_SOURCES:
             raise ScenarioError(f"--vehicles {vehicles}: expected one of {', '.join(VEHICLE_SOURCES)}")
         if vehicles in REAL_KINDS and not sitl_bin:
@@ -112,7 +120,8 @@ class LocalStack:
         self.out_dir = out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
         self.run_log = out_dir / "run.mcap"
-        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.profile = self._security_profile(sc.security.enabled if secure is None else secure)
+        self.endpoint = f"{'tls' if self.profile else 'tcp'}/127.0.0.1:{free_tcp_port()}"
         zenoh_args = ["--mode", "client", "--connect", self.endpoint]
         scenario_arg, count = sc.path, ["--count", str(sc.count)]
         self.real: RealSitl | None = None
@@ -134,17 +143,46 @@ class LocalStack:
         bridge_args = ["--only-listed", *vehicle_args]
         if backend:
             bridge_args += ["--backend", backend]
+        if signing_key:  # hex, checked by cmd_up; MAVSDK cannot sign: refused here, before anything starts
+            from adapters.roster import vehicles_from_scenario
+
+            vehicles_from_scenario(sc, backend=backend, signing_key=bytes.fromhex(signing_key))
+            bridge_args += ["--signing-key", signing_key]
+            if self.vehicles == "sitl":
+                sitl_args += ["--signing-key", signing_key]
+        z = {n: [*self._identity_args(n), *zenoh_args] for n in self.ORDER}
         argv = {
-            "record": cli_argv("-q", "record", scenario_arg, "--out", str(self.run_log), *zenoh_args),
-            "sitl": cli_argv("sitl", scenario_arg, *count, *sitl_args, *zenoh_args),
-            "daemon": cli_argv("daemon", scenario_arg, *count, *zenoh_args),
-            "bridge": cli_argv("bridge", scenario_arg, *count, *bridge_args, *zenoh_args),
+            "record": cli_argv("-q", "record", scenario_arg, "--out", str(self.run_log), *z["record"]),
+            "sitl": cli_argv("sitl", scenario_arg, *count, *sitl_args, *z["sitl"]),
+            "daemon": cli_argv("daemon", scenario_arg, *count, *z["daemon"]),
+            "bridge": cli_argv("bridge", scenario_arg, *count, *bridge_args, *z["bridge"]),
         }
         names = [n for n in self.ORDER if record or n != "record"]
         self.parts = {n: ChildProcess(argv[n], out_dir / f"{n}.log", name=n) for n in names}
         self.view = LiveView(sc)
-        self.session: zenoh.Session | None = None
+        self.router: zenoh.Session | None = None
+        self.session: zenoh.Session | None = None  # what up's view subscribes through (the router, or secure: "view")
         self._subs: list = []
+
+    # up's part -> its identity in the secure profile (the stand-in publishes the world)
+    IDENTITIES = {"record": "record", "sitl": "world", "daemon": "daemon", "bridge": "bridge"}
+
+    def _security_profile(self, secure: bool) -> Path | None:
+        """The secure profile's directory (made in the run directory unless [security] certs), or None."""
+        if not secure:
+            return None
+        from guidance.runtime.security.profile import profile_for_up
+
+        try:
+            return profile_for_up(self.sc.security.certs, self.out_dir, self.sc.prefix, self.sc.security.passwords,
+                                  base=Path(self.sc.path).parent if self.sc.path else None)  # certs: from the file
+        except ValueError as exc:
+            raise ScenarioError(f"{self.sc.path}: security.certs: {exc}") from None
+
+    def _identity_args(self, part: str) -> list[str]:
+        if self.profile is None:
+            return []
+        return ["--zenoh-config", str(self.profile / f"{self.IDENTITIES[part]}.json5")]
 
     def _vehicle_urls(self, sitl_bin: str | None, sitl_defaults: str | None, speed_up: float | None,
                       tcp_base: int | None) -> list[str]:
@@ -168,17 +206,39 @@ class LocalStack:
         """Open the router, launch the real SITL instances (if any), and start every part, the recorder first."""
         if self.real is not None:
             self.real.start(log)
-        self.session = zenoh.open(router_config([self.endpoint]))
+        router_file = self.profile / "router.json5" if self.profile else None
+        self.router = self.session = open_session(router_config([self.endpoint], router_file))
+        if self.profile is not None:  # up's own view: a client that may only subscribe, like any part
+            view = self.profile / "view.json5"
+            view = view if view.is_file() else self.profile / "record.json5"
+            self.session = open_session(build_config("client", [self.endpoint], None, view))
+        self._subscribe_view()
+        log.info("Zenoh router on %s%s; run directory %s", self.endpoint,
+                 f" (secure profile {self.profile})" if self.profile else "", self.out_dir)
+        for part in self.parts.values():
+            part.start(log)
+            if part.name == "record":
+                time.sleep(0.5)  # let the recorder subscribe before anything is published
+
+    def _subscribe_view(self) -> None:
         prefix, v = self.sc.prefix, self.view
         for key, cb in ((f"{prefix}/status/*", v.on_status), (f"{prefix}/state/*", v.on_state),
                         (f"{prefix}/target", v.on_target), (f"{prefix}/obstacle/*", v.on_obstacle),
                         (f"{prefix}/world", v.on_world), (f"{prefix}/metrics/**", v.on_metrics)):
             self._subs.append(self.session.declare_subscriber(key, cb))
-        log.info("Zenoh router on %s; run directory %s", self.endpoint, self.out_dir)
-        for part in self.parts.values():
-            part.start(log)
-            if part.name == "record":
-                time.sleep(0.5)  # let the recorder subscribe before anything is published
+
+    def restart_router(self, down_s: float) -> None:
+        """Close the router in this process, wait ``down_s`` (s), open it again on the same endpoint (a fault
+        injection: every part must reconnect by itself). Not with the secure profile."""
+        if self.profile is not None or self.router is None:
+            raise RuntimeError("restart_router: only the open profile's router, once started")
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        self.router.close()
+        time.sleep(down_s)
+        self.router = self.session = open_session(router_config([self.endpoint]))
+        self._subscribe_view()
 
     def restart(self, name: str) -> None:
         """Start a part again (after it died or was killed), with the same arguments and log."""
@@ -199,9 +259,9 @@ class LocalStack:
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
-        if self.session is not None:
-            self.session.close()
-            self.session = None
+        for s in {id(x): x for x in (self.session, self.router) if x is not None}.values():
+            s.close()
+        self.session = self.router = None
 
     def crashed(self) -> list[str]:
         return [p.name for p in self.parts.values() if p.returncode not in (0, None)]
@@ -239,9 +299,22 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ScenarioError("--gcs-port goes with --vehicles sitl (the stand-in sends the GCS link)")
     if args.view is not None and not 0 <= args.view < 65536:
         raise ScenarioError(f"--view {args.view}: expected a TCP port, 0 to 65535")
+    if args.signing_key is not None and args.vehicles != "sitl":
+        # Only the stand-in takes the key from the command line; a real SITL or an external vehicle would
+        # stay unsigned (no SETUP_SIGNING is sent) and the signed bridge would drop all its telemetry.
+        raise ScenarioError(f"--signing-key goes with --vehicles sitl: --vehicles {args.vehicles} would stay unsigned "
+                            "and the bridge would drop its telemetry (set up signing on the vehicles, then give "
+                            "the key as the scenario's vehicles.signing_key)")
+    if args.signing_key is not None:
+        from guidance.contracts.mavcodec import parse_signing_key
+
+        try:
+            parse_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise ScenarioError(f"--signing-key: {exc}") from None
     stack = LocalStack(sc, Path(args.out or _new_run_dir(sc.name)), args.autopilot, args.backend, args.speed_up,
                        vehicles=args.vehicles, sitl_bin=args.sitl_bin, sitl_defaults=args.sitl_defaults,
-                       gcs_port=args.gcs_port)
+                       gcs_port=args.gcs_port, signing_key=args.signing_key, secure=args.secure or None)
     failure: str | None = None
     interrupted_st: float | None = None
     live = _status_live(args)

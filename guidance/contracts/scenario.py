@@ -349,7 +349,11 @@ class Bridge(_Section):
     takeoff_timeout_s: Positive = 30.0
     connect_timeout_s: Positive = 60.0  # no heartbeat this long after start: error
     position_timeout_s: Positive = 120.0  # heartbeat but no fixed position (3-D fix / EKF / home) this long: error
-    link_timeout_s: Positive = 3.0  # no heartbeat this long: link_lost (token dropped, state stops)
+    link_timeout_s: Positive = 3.0  # no valid message from the vehicle this long: link_lost (token dropped, state stops)
+    # The vehicle's own setpoint-loss timeout, set by the bridge while configuring (PX4 COM_OF_LOSS_T, default 1 s;
+    # ArduPilot GUID_TIMEOUT, default 3 s): how long a vehicle flies its last setpoint open loop if the bridge dies.
+    # 0: leave the vehicle's value. Else 0.1 to 5 s (GUID_TIMEOUT's range) and at least 3 setpoint periods.
+    setpoint_timeout_s: Annotated[float, msgspec.Meta(ge=0, le=5)] = 0.5
     command_timeout_s: Positive = 3.0  # a mode or arm change not seen in the heartbeat this long: retry
     command_attempts: PositiveInt = 3  # bounded retries of takeoff and mode changes (and GUIDED re-sets)
     arm_timeout_s: Positive = 120.0  # a vehicle that refuses to arm as not ready yet: error after this long
@@ -417,6 +421,14 @@ class ZenohSection(_Section):
     listen: list[str] = []
 
 
+class Security(_Section):
+    """The secure profile of ``up`` (docs/security.md): mutual TLS, user/password, default-deny access control."""
+
+    enabled: bool = False  # up runs secure (as with --secure)
+    certs: str | None = None  # a `swarm-guidance certs` directory (relative to the scenario file); None: up makes one
+    passwords: bool = True  # user/password authentication on top of the certificates (when up makes the profile)
+
+
 class Meta(_Section):
     name: str
     description: str = ""
@@ -440,6 +452,7 @@ class Scenario(_Section):
     bridge: Bridge = msgspec.field(default_factory=Bridge)
     sitl: Sitl = msgspec.field(default_factory=Sitl)
     zenoh: ZenohSection = msgspec.field(default_factory=ZenohSection)
+    security: Security = msgspec.field(default_factory=Security)
     path: str = ""
 
     @property
@@ -626,6 +639,17 @@ def _check_cross_fields(sc: Scenario) -> None:
         # rho is floored at rho_min: it would never enter the band rho <= rho0, and obstacle avoidance would be off.
         raise ScenarioError(f"{where}: law.rho_min: must be less than law.rho0 ({sc.law.rho0}), "
                             "or obstacle avoidance is off")
+    if sc.law.v_max > sc.kinematics.speed_max_mps:
+        # The law would command speeds the vehicle cannot fly, and the bridge takes a setpoint up to 1.5 x
+        # the vehicle's limit only to absorb rounding (adapters.zenoh_io.SPEED_MARGIN).
+        raise ScenarioError(f"{where}: law.v_max: must not exceed kinematics.speed_max_mps "
+                            f"({sc.kinematics.speed_max_mps}), the vehicle's speed limit")
+    timeout = sc.bridge.setpoint_timeout_s
+    if timeout and timeout < max(0.1, 3 / sc.rates.setpoint_hz):
+        # Below the bridge's worst gap between setpoints (about 2.2 periods) the vehicle would drop out of
+        # OFFBOARD/GUIDED while the bridge streams; ArduPilot takes 0.1 s at the least.
+        raise ScenarioError(f"{where}: bridge.setpoint_timeout_s: expected 0 (leave the vehicle's own) or at least "
+                            f"{max(0.1, 3 / sc.rates.setpoint_hz):g} s (0.1 s and 3 periods of rates.setpoint_hz)")
     ids = [v.id for v in sc.vehicles.entries]
     if len(set(ids)) != len(ids):
         raise ScenarioError(f"{where}: vehicles.entries.id: duplicate ids")

@@ -124,6 +124,7 @@ class Setpoint(_Payload, kw_only=True):
     branch: the law's branch ("tracking", "repelling"), or "hold" when the daemon commands
     zero velocity for a reason (``reason``, e.g. "target stale").
     input_age_s: age at the tick of the oldest input used (state, target, obstacles), s.
+    slot: mode "slots" (docs/swarm-modes.md), the lattice slot the UAV tracks; -1 (absent) otherwise.
     """
 
     KIND = "setpoint"
@@ -133,6 +134,7 @@ class Setpoint(_Payload, kw_only=True):
     branch: Branch
     input_age_s: float = 0.0
     reason: str = ""
+    slot: Annotated[int, msgspec.Meta(ge=-1, le=2**31 - 1)] = -1
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -241,6 +243,10 @@ class TickInputs(_Payload, kw_only=True):
     target_t:  the stamp of the target sample used; None when the tick held (``reason``).
     obstacles, obstacle_t, obstacle_age_s: the obstacles in the law's row order, the stamp
                of each sample used, and the dead-reckoning age used (0: as received).
+    slot_previous, slot_resolve: mode "slots", the assigner's state the tick started from: each
+               UAV's slot at the last tick in the law's row order (-1 none), and whether the
+               assignment was due to be solved again (``guidance.modes.SlotAssigner``). Empty
+               in other modes.
     """
 
     KIND = "tick-inputs"
@@ -255,6 +261,8 @@ class TickInputs(_Payload, kw_only=True):
     obstacles: list[Name] = msgspec.field(default_factory=list)
     obstacle_t: list[float] = msgspec.field(default_factory=list)
     obstacle_age_s: list[float] = msgspec.field(default_factory=list)
+    slot_previous: list[Annotated[int, msgspec.Meta(ge=-1, le=2**31 - 1)]] = msgspec.field(default_factory=list)
+    slot_resolve: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -267,6 +275,8 @@ class TickInputs(_Payload, kw_only=True):
             raise ValueError("schema: `id_runs` has an empty run or an id out of range")
         if len(self.state_t) != len(self.state_n) or sum(self.state_n) != sum(counts):
             raise ValueError("schema: `state_t`/`state_n` do not cover the ids")
+        if self.slot_previous and len(self.slot_previous) != sum(counts):
+            raise ValueError("schema: `slot_previous` does not cover the ids")
         if len(self.extrapolated) != len(self.extrapolated_age_s):
             raise ValueError("schema: `extrapolated_age_s` length differs from `extrapolated`")
         if not (len(self.obstacles) == len(self.obstacle_t) == len(self.obstacle_age_s)):

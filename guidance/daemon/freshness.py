@@ -7,6 +7,7 @@ rule and its timeouts are explained in docs/daemon.md.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,10 @@ __all__ = [
     "select_states",
     "select_obstacles",
     "target_hold_reason",
+    "QueueLateness",
+    "GHOST_S",
+    "neighbour_ghosts",
+    "resume_hold_reason",
 ]
 
 FRESH = 0  # used as received
@@ -142,3 +147,78 @@ def target_hold_reason(age_s: float | None, target_stale_s: float) -> str:
     if age_s > target_stale_s:
         return f"target stale: last sample {age_s:.2f} s ago (> target_stale_s {target_stale_s:g} s)"
     return ""
+
+
+class QueueLateness:
+    """How long a queue on the way held each key's samples back, from the sender's own stamps alone.
+
+    Staleness is judged on receipt (a sender's clock may be off or jump), but a sample can be
+    received late: a partition that heals within the Zenoh lease keeps the sessions up, and
+    the routers then deliver what they queued, seconds old, in a burst "received now"
+    (measured across two network namespaces: states 4.9 s old, and a setpoint 4.7 s old,
+    all judged fresh on receipt; docs/faults.md). Per key, ``d = rx - t`` (receipt on the
+    receiver's clock minus the sender's stamp) is the clock offset plus the delivery delay;
+    its smallest value since the key's last reset is the baseline (the fastest delivery seen)
+    and a sample's lateness is ``d - baseline`` (s, >= 0). The sender's clock is never compared
+    with the receiver's: an offset cancels, a clock stepped forward lowers the baseline at once,
+    and a stamp that goes backwards (a clock stepped back, a restarted sender) resets it. A
+    backward step smaller than the sample period cannot be told from a delay and shows as up
+    to that much lateness. ``max_keys`` bounds the memory (beyond it, new keys count no lateness).
+    """
+
+    def __init__(self, max_keys: int = 100_000) -> None:
+        self._base: dict[object, tuple[float, float]] = {}  # key -> (baseline d, last stamp t)
+        self.max_keys = max_keys
+        self.resets = 0  # stamps that went backwards
+
+    def lateness(self, key: object, rx: float, t: float) -> float:
+        """Seconds the sample of ``key`` received at ``rx`` (receiver's clock) with stamp ``t`` (sender's) is late."""
+        if not (math.isfinite(rx) and math.isfinite(t)):
+            return 0.0
+        d = rx - t
+        got = self._base.get(key)
+        if got is None or t < got[1]:
+            if got is not None:
+                self.resets += 1
+            if got is not None or len(self._base) < self.max_keys:
+                self._base[key] = (d, t)
+            return 0.0
+        base = min(got[0], d)
+        self._base[key] = (base, t)
+        return d - base
+
+
+def resume_hold_reason(since_gap_s: float | None, settle_s: float) -> str:
+    """Why every setpoint still holds ``since_gap_s`` (s) after the target came back from stale ('' to fly).
+
+    After a gap every input comes back within about one telemetry period, not at once; the
+    ticks in between would guide the UAVs heard first as if the others were not there.
+    Holding ``settle_s`` more lets the whole swarm be heard again first. None: no gap.
+    """
+    if since_gap_s is None or since_gap_s >= settle_s:
+        return ""
+    return f"inputs back after a gap: settling for {settle_s:g} s so that every UAV is heard again"
+
+
+GHOST_S = 10.0  # s: how long a dropped UAV stays a neighbour at its last estimated position
+
+
+def neighbour_ghosts(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, usable: np.ndarray, positions: np.ndarray,
+                     stale_s: float, ghost_s: float = GHOST_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dropped UAVs kept as stationary neighbours: (ghost (N,) bool, positions (N, 2) m, dead-reckoning age (N,) s).
+
+    A UAV whose state is older than 2 stale_s is not guided, but for ``ghost_s`` more it stays
+    in the computation as a neighbour, frozen where its last state dead-reckoned to 2 stale_s
+    puts it: a vehicle whose telemetry stopped is still in the air, and its own failsafe
+    (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT: 0.5 s as the bridge sets them, else 1 s and 3 s) stops it about there. Dropping it
+    let its neighbours fly into it (measured at 20 % loss: 0.10 m; docs/faults.md).
+    ``positions`` are :func:`select_states`'s; the age column is the dead-reckoning age each
+    row of the law uses (age where dead-reckoned, 2 stale_s for a ghost, 0 where fresh).
+    """
+    age = np.asarray(age_s, dtype=np.float64)
+    ghost = ~usable & np.isfinite(age) & (age <= ghost_s)
+    dr_age = np.where(usable, np.where(age > stale_s, age, 0.0), 2.0 * stale_s)
+    if ghost.any():
+        positions = positions.copy()
+        positions[ghost] = dead_reckon(pos[ghost], vel[ghost], dr_age[ghost], np.ones(int(ghost.sum()), dtype=bool))
+    return ghost, positions, dr_age

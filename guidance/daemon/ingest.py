@@ -18,6 +18,7 @@ import numpy as np
 
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
+from guidance.daemon.freshness import QueueLateness
 
 __all__ = ["Inputs", "StateTable", "KIND_STATE", "KIND_BATCH", "KIND_TARGET", "KIND_OBSTACLE"]
 
@@ -30,6 +31,8 @@ KIND_OBSTACLE = "obstacle"
 
 # Malformed keys are logged once each; past this many distinct keys, once more in all.
 _MAX_LOGGED_KEYS = 10_000
+# A sample held back longer than this by a queue on the way is counted as "late" (metrics only).
+LATE_COUNT_S = 0.1
 
 
 class StateTable:
@@ -151,6 +154,11 @@ class Inputs:
         self.dropped: Counter[str] = Counter()  # malformed, by reason
         self.superseded = 0  # overwritten before the tick read them
         self.decoded = 0
+        # Receipt times are corrected for what a queue held back (freshness.QueueLateness): a
+        # sample delivered late after a partition is judged by how old it is, not as fresh.
+        self.lateness = QueueLateness()
+        self.late = 0  # samples more than LATE_COUNT_S late
+        self.late_max_s = 0.0
         self._pending: dict[tuple[str, str], tuple[bytes, float]] = {}
         self._lock = threading.Lock()
         self._batch_slots: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -215,12 +223,13 @@ class Inputs:
                         raise WireError("key_mismatch", f"payload id {s.id} on key {key}")
                     ids.append(s.id)
                     rows.append((s.x, s.y, s.vx, s.vy))
-                    rxs.append(rx)
+                    rxs.append(self._received_at(key, rx, s.t))
                     ts.append(s.t)
                 elif kind == KIND_BATCH:
                     self._take_batch(key, raw, rx)
                 elif kind == KIND_TARGET:
-                    self.target = Latest(wire.decode(raw, wire.Target), rx)
+                    tg = wire.decode(raw, wire.Target)
+                    self.target = Latest(tg, self._received_at(key, rx, tg.t))
                 else:
                     self._take_obstacle(key, raw, rx)
             except WireError as exc:
@@ -234,8 +243,17 @@ class Inputs:
         self.decoded += valid
         return valid
 
+    def _received_at(self, key: str, rx: float, t: float) -> float:
+        """The receipt time ``rx`` less the time a queue held the sample back (s, receiver's clock)."""
+        late = self.lateness.lateness(key, rx, t)
+        if late > LATE_COUNT_S:
+            self.late += 1
+            self.late_max_s = max(self.late_max_s, late)
+        return rx - late
+
     def _take_batch(self, key: str, raw: bytes, rx: float) -> None:
         b = wire.decode_state_batch(raw)  # = wire.decode(raw, StateBatch), checked in numpy
+        rx = self._received_at(key, rx, b.t)
         ids = b.ids
         # A source usually sends the same ids in the same order: reuse its checked slots.
         cached = self._batch_slots.get(key)
@@ -255,7 +273,7 @@ class Inputs:
         o = wire.decode(raw, wire.ObstacleState)
         if self.keys.last_chunk(key) != o.name:
             raise wire.WireError("key_mismatch", f"obstacle name {o.name!r} on key {key}")
-        self.obstacles[o.name] = Latest(o, rx)
+        self.obstacles[o.name] = Latest(o, self._received_at(key, rx, o.t))
 
     def _drop(self, key: str, reason: str, detail: str) -> None:
         with self._lock:
@@ -275,7 +293,8 @@ class Inputs:
         """A consistent snapshot of the counters (safe from any thread)."""
         with self._lock:
             return {"received": dict(self.received), "dropped": dict(self.dropped),
-                    "superseded": self.superseded, "decoded": self.decoded}
+                    "superseded": self.superseded, "decoded": self.decoded, "late": self.late,
+                    "late_max_s": round(self.late_max_s, 3)}
 
     def forget_obstacle(self, name: str) -> None:
         self.obstacles.pop(name, None)

@@ -70,11 +70,14 @@ class TickResult:
     target: np.ndarray | None
     obstacles: np.ndarray
     extrapolated_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    slot: np.ndarray | None = None  # (K,) mode "slots": each UAV's slot (guidance.modes), else None
+    slot_previous: np.ndarray | None = None  # (L,) mode "slots": the assigner's previous slots, law order
+    slot_resolve: bool = True  # mode "slots": whether the assignment was due to be solved again
     state_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) age of each UAV's own state
     # which samples the law was given (wire.TickInputs): stamps are the samples' own t
     law_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (L,) stamp of each law UAV's state
     law_extrapolated: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (L,)
-    law_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (L,) state age at the tick
+    law_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (L,) dead-reckoning age used (0 if fresh)
     target_t: float | None = None  # stamp of the target sample used (None on hold)
     obstacle_names: list[str] = field(default_factory=list)  # (M,) in the rows' order
     obstacle_t: list[float] = field(default_factory=list)  # (M,) stamps
@@ -139,6 +142,7 @@ class GuidanceDaemon:
         self.obstacle_expiry_s = g.obstacle_expiry_s
         self.params = scenario.law_params
         self.mode, self.mode_options = scenario.law.mode, modes.options(scenario.law)  # guidance.modes
+        self.slots = modes.SlotAssigner() if self.mode == "slots" else None  # slot state across ticks
 
         self.inputs = Inputs(self.keys, clock)
         self.claim = ShardClaim(shard=self.shard, uavs=self.spec, started=wall_clock(),
@@ -157,6 +161,9 @@ class GuidanceDaemon:
         self._transitions = Transitions(self.stale_s, self.obstacle_expiry_s, self.alive_uavs, self._liveliness_text)
         # The world's clock (latest WorldStatus and its receipt time), if a world publishes one.
         self._world: tuple[float, wire.WorldStatus] | None = None
+        # After the target was stale (a gap), hold stale_s more once it is back (freshness.resume_hold_reason).
+        self._target_gap = False
+        self._back_since: float | None = None
         # counters
         self.ticks = 0
         self.overruns = 0
@@ -319,15 +326,20 @@ class GuidanceDaemon:
         fresh, extrap, usable, q = sel.fresh, sel.dead_reckoned, sel.usable, sel.positions
         self._transitions.states(st.ids, age, extrap, usable)
 
-        law_ids = st.ids[usable]
-        q_law = q[usable]
-        age_law = age[usable]
+        # A dropped UAV stays a neighbour, not guided, where it probably is (freshness.neighbour_ghosts).
+        ghost, q, dr_age = freshness.neighbour_ghosts(st.pos, st.vel, age, usable, q, self.stale_s)
+        in_law = usable | ghost
+        law_ids = st.ids[in_law]
+        q_law = q[in_law]
+        age_law = age[in_law]
         if self.uav_ids is None:
             own = np.ones(law_ids.shape[0], dtype=bool)
         else:
             if self._own_array is None:
                 self._own_array = np.sort(np.fromiter(self.uav_ids, dtype=np.int64, count=len(self.uav_ids)))
             own = np.isin(law_ids, self._own_array)
+        if ghost.any():
+            own &= ~ghost[in_law]
         self.last_counts = {"live": int(np.count_nonzero(fresh)), "stale": int(np.count_nonzero(extrap)),
                             "dropped": int(np.count_nonzero(~usable)), "own": int(np.count_nonzero(own))}
 
@@ -338,7 +350,9 @@ class GuidanceDaemon:
         tgt = self.inputs.target
         reason = freshness.target_hold_reason(None if tgt is None else now - tgt.rx, self.target_stale_s)
         if not reason:
-            reason = self._world_hold(now)
+            reason = self._world_hold(now) or self._settling(now)
+        elif tgt is not None:
+            self._target_gap, self._back_since = True, None
         own_ids = law_ids[own]
         if own_ids.shape[0] < 2 or bool((own_ids[1:] > own_ids[:-1]).all()):
             order = slice(None)  # already ascending (the usual case: slots follow the ids): no sort, no copy
@@ -347,6 +361,7 @@ class GuidanceDaemon:
         ids_out = own_ids[order]
         own_age = age_law[own][order]
         k = ids_out.shape[0]
+        slot_own, previous, resolve = None, None, True
         if reason or k == 0:
             self._transitions.hold(reason)
             setpoints = np.zeros((k, 2))
@@ -357,8 +372,12 @@ class GuidanceDaemon:
             self._transitions.hold("")
             target_row = np.array([tgt.payload.x, tgt.payload.y, tgt.payload.vx, tgt.payload.vy])
             # The mode sees every usable UAV, not only the shard's: shards given the same inputs agree.
+            previous, resolve = self.slots.before(law_ids, t) if self.slots else (None, True)
             res = modes.evaluate(q_law, target_row[0:2], target_row[2:4], obs_rows, self.params, self.mode,
-                                 **self.mode_options)
+                                 previous=previous, resolve=resolve, **self.mode_options)
+            if self.slots:
+                self.slots.after(law_ids, res.slot, resolve, t)
+                slot_own = res.slot[own][order]
             setpoints = res.setpoints[own][order]
             branch = res.branch[own][order]
             # oldest input the UAV's own setpoint used: its state, the target, the obstacles
@@ -368,9 +387,21 @@ class GuidanceDaemon:
                           input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
                           positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
                           extrapolated_ids=st.ids[extrap], state_age_s=own_age,
-                          law_t=st.t[usable], law_extrapolated=extrap[usable], law_age_s=age_law,
+                          law_t=st.t[in_law], law_extrapolated=(extrap | ghost)[in_law], law_age_s=dr_age[in_law],
                           target_t=None if target_row is None else tgt.payload.t,
-                          obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr)
+                          obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr,
+                          slot=slot_own, slot_previous=previous, slot_resolve=resolve)
+
+    def _settling(self, now: float) -> str:
+        """The hold reason while the inputs settle after a gap in the target ('' once settled, or with no gap)."""
+        if self._target_gap:
+            self._target_gap, self._back_since = False, now
+        if self._back_since is None:
+            return ""
+        reason = freshness.resume_hold_reason(now - self._back_since, self.stale_s)
+        if not reason:
+            self._back_since = None
+        return reason
 
     def _obstacles(self, now: float) -> tuple[np.ndarray, list[float], list[str], list[float], list[float]]:
         """The obstacle rows (M, 5) the law gets at ``now``, with their ages, names, stamps and dead-reckoning ages."""
@@ -395,9 +426,11 @@ class GuidanceDaemon:
         if self.publish in ("keys", "both"):
             encode, Setpoint = wire.encode, wire.Setpoint
             pubs, budget = self._publishers, _NEW_PUBLISHERS_PER_TICK
-            for uav, (vx, vy), b, a in zip(r.ids.tolist(), r.setpoints.tolist(), r.branch.tolist(), r.input_age_s.tolist()):
+            slots = r.slot.tolist() if r.slot is not None else [-1] * r.ids.shape[0]
+            for uav, (vx, vy), b, a, sl in zip(r.ids.tolist(), r.setpoints.tolist(), r.branch.tolist(),
+                                               r.input_age_s.tolist(), slots):
                 sp = encode(Setpoint(t=r.t, id=uav, vx=vx, vy=vy, branch=wire.BRANCH_NAMES[b], input_age_s=a,
-                                     reason=r.reason if b == HOLD else ""))
+                                     reason=r.reason if b == HOLD else "", slot=sl))
                 p = pubs.get(uav)
                 if p is None and budget > 0:
                     budget -= 1
@@ -434,7 +467,8 @@ class GuidanceDaemon:
             t=r.t, shard=self.shard, id_runs=id_runs, state_t=state_t, state_n=state_n,
             extrapolated=ids[ex].tolist(), extrapolated_age_s=r.law_age_s[ex].tolist(),
             target_t=r.target_t, reason=r.reason, obstacles=list(r.obstacle_names),
-            obstacle_t=list(r.obstacle_t), obstacle_age_s=list(r.obstacle_age_s))
+            obstacle_t=list(r.obstacle_t), obstacle_age_s=list(r.obstacle_age_s),
+            slot_previous=[] if r.slot_previous is None else r.slot_previous.tolist(), slot_resolve=r.slot_resolve)
 
     def tick_once(self, now: float | None = None, t: float | None = None) -> TickResult:
         """One tick: compute at ``now`` (default: the clock), publish, count; return what it did."""
@@ -508,6 +542,8 @@ class GuidanceDaemon:
             "received": counters["received"],
             "dropped": counters["dropped"],
             "superseded": counters["superseded"],
+            "late": counters["late"],
+            "late_max_s": counters["late_max_s"],
             "uavs_live": c["live"],
             "uavs_stale": c["stale"],
             "uavs_dropped": c["dropped"],

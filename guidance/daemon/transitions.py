@@ -11,6 +11,7 @@ from collections.abc import Callable, Collection
 
 import numpy as np
 
+from guidance.daemon.freshness import GHOST_S
 from guidance.daemon.shards import format_uav_spec
 
 __all__ = ["Transitions"]
@@ -60,13 +61,14 @@ class Transitions:
         lost = sorted(dropped_now - self.dropped_uavs)
         if len(lost) > _MAX_LINES:
             alive = sum(1 for u in lost if str(u) in self.alive_uavs)
-            log.error("%d UAVs (%s): no state for over 2 x stale_s: DROPPED from the computation, so their "
-                      "neighbours no longer avoid them; %d of them still have their link token", len(lost),
-                      format_uav_spec(lost)[:400], alive)
+            log.error("%d UAVs (%s): no state for over 2 x stale_s: DROPPED, no longer guided; kept for %g s as "
+                      "stationary neighbours where last estimated; %d of them still have their link token", len(lost),
+                      format_uav_spec(lost)[:400], GHOST_S, alive)
         else:
             for uav in lost:
-                log.error("UAV %d: no state for %.2f s (> 2 x stale_s): DROPPED from the computation, so its "
-                          "neighbours no longer avoid it; %s", uav, by_id[uav], self.liveliness_text(uav))
+                log.error("UAV %d: no state for %.2f s (> 2 x stale_s): DROPPED, no longer guided; kept for %g s as "
+                          "a stationary neighbour where last estimated; %s", uav, by_id[uav], GHOST_S,
+                          self.liveliness_text(uav))
         back = sorted((self.extrapolating | self.dropped_uavs) - extrap_now - dropped_now)
         if len(back) > _MAX_LINES:
             log.info("%d UAVs (%s): fresh state again", len(back), format_uav_spec(back)[:400])

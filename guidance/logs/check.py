@@ -274,14 +274,16 @@ def _inputs_at(when: float, c: _Collected, g: Guidance) -> _Inputs:
     """
     uids, rx, st = _latest(c.states, c.order, when, 4)
     sel = freshness.select_states(st[:, 0:2], st[:, 2:4], when - rx, g.stale_s)
-    usable = sel.usable
+    # dropped UAVs stay stationary neighbours for a while, as in the daemon
+    ghost, q, _ = freshness.neighbour_ghosts(st[:, 0:2], st[:, 2:4], when - rx, sel.usable, sel.positions, g.stale_s)
+    usable = sel.usable | ghost
     ids = np.asarray(uids, dtype=np.int64)[usable].tolist()
     tg = c.target.at(when)
     hold = freshness.target_hold_reason(None if tg is None else when - tg[0], g.target_stale_s)
     target_row = None if hold else tg[1]  # type: ignore[index]
     _, rx, obs = _latest(c.obstacles, sorted(c.obstacles), when, 5)
     obs_sel = freshness.select_obstacles(obs, when - rx, g.obstacle_stale_s, g.obstacle_expiry_s)
-    return ids, sel.positions[usable], target_row, obs_sel.rows
+    return ids, q[usable], target_row, obs_sel.rows
 
 
 def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tuple[_Inputs | None, str, int]:
@@ -326,15 +328,18 @@ def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tupl
     return (ids, q, target_row, obs), "", ambiguous
 
 
-def _evaluate(inputs: _Inputs, params: law.LawParams, spec: Law) -> tuple[dict[int, tuple[float, float, int]], bool]:
+def _evaluate(inputs: _Inputs, params: law.LawParams, spec: Law,
+              rec: wire.TickInputs | None = None) -> tuple[dict[int, tuple[float, float, int]], bool]:
+    """The setpoints the daemon should have sent; ``rec``: its record, whose slot state mode "slots" starts from."""
     ids, q, target_row, obs = inputs
     if target_row is None:
         return {uid: (0.0, 0.0, wire.HOLD) for uid in ids}, True
     if not ids:
         return {}, False
     # The scenario's mode (guidance.modes), on the inputs in the daemon's order: the slot assignment matches.
+    previous = np.asarray(rec.slot_previous, dtype=np.int64) if rec is not None and rec.slot_previous else None
     res = modes.evaluate(q, np.asarray(target_row[0:2]), np.asarray(target_row[2:4]), obs, params, spec.mode,
-                         **modes.options(spec))
+                         previous=previous, resolve=True if rec is None else rec.slot_resolve, **modes.options(spec))
     return {uid: (float(res.setpoints[i, 0]), float(res.setpoints[i, 1]), int(res.branch[i]))
             for i, uid in enumerate(ids)}, False
 
@@ -384,7 +389,7 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
                 missing_first = missing_first or f"t = {tk.log_time - first_log:.3f} s: {missing}"
             else:
                 exact = True
-                expected, held = _evaluate(inputs, params, spec)
+                expected, held = _evaluate(inputs, params, spec, got[1])
         if not exact:
             expected, held = _recompute(tk.t, params, c, g, spec)
         report.exact_ticks += int(exact)

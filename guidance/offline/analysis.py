@@ -154,6 +154,17 @@ def pairwise_min(q: np.ndarray) -> float:
     return float(d[:, 1].min())
 
 
+def _sample_min(q: np.ndarray) -> tuple[float, int, int]:
+    """Smallest distance between two of the points q (N, 2) with finite coordinates, and the pair (i < j)."""
+    ok = np.flatnonzero(np.all(np.isfinite(q), axis=1))
+    if ok.size < 2:
+        return math.inf, 0, 0
+    d, nn = cKDTree(q[ok]).query(q[ok], k=2)
+    a = int(np.argmin(d[:, 1]))
+    i, j = int(ok[a]), int(ok[nn[a, 1]])
+    return float(d[a, 1]), min(i, j), max(i, j)
+
+
 @dataclass
 class Extreme:
     """Where and when a minimum over the track happened (swarm frame)."""
@@ -240,7 +251,14 @@ def track_min_separation(series: RunSeries) -> Extreme | None:
             if dist[b, c] < best[0]:
                 best = (float(dist[b, c]), a + b, float(s[b, c]), int(i_idx[c]), int(j_idx[c]))
     else:
-        bound = min((pairwise_min(q[m]) for m in range(q.shape[0])), default=math.inf)
+        # Every sample's own closest pair first: that is what an interval with an unknown end
+        # (NaN) counts, and the intervals below only see agents known at both ends.
+        for m in range(q.shape[0]):
+            value, i, j = _sample_min(q[m])
+            if value < best[0]:
+                at_end = m == q.shape[0] - 1
+                best = (value, m - 1 if at_end else m, 1.0 if at_end else 0.0, i, j)
+        bound = best[0]
         for m in range(q.shape[0] - 1):
             q0, q1 = q[m], q[m + 1]
             ok = np.flatnonzero(np.all(np.isfinite(q0), axis=1) & np.all(np.isfinite(q1), axis=1))

@@ -116,6 +116,8 @@ def simulate(
     control_every = 1 if kin.control_hz is None else max(1, int(round(1.0 / (kin.control_hz * dt))))
     delay = int(round(kin.latency_s / dt))
     history = [q] * (delay + 1)  # the swarm as the law sees it, delay steps ago
+    ids = scenario.uav_ids()
+    assigner = modes.SlotAssigner() if mode == "slots" else None  # slot state across ticks, as the daemon keeps it
     k = 0
     for step in range(steps + 1):
         t = float(times[step])
@@ -123,8 +125,11 @@ def simulate(
         if step % control_every == 0:
             # The law sees positions, target and obstacles `delay` steps old (the live pipeline's latency).
             seen = max(step - delay, 0)
+            previous, resolve = assigner.before(ids, t) if assigner else (None, True)
             res = modes.evaluate(history[0], tp_all[seen], tv_all[seen], obs_all[seen], params, mode,
-                                 checked=False, **mode_options)
+                                 previous=previous, resolve=resolve, checked=False, **mode_options)
+            if assigner:
+                assigner.after(ids, res.slot, resolve, t)
         # Extrema at every step, so a near miss between samples is not lost.
         min_sep = min(min_sep, _min_pair_distance(q))
         if m:
@@ -158,7 +163,7 @@ def simulate(
         branch=br_log[:k],
         target=tgt_log[:k],
         obstacles=obs_log[:k],
-        ids=scenario.uav_ids(),
+        ids=ids,
         obstacle_names=[o.name for o in scenario.obstacles],
         min_separation_m=min_sep,
         min_clearance_m=min_clear,
@@ -212,9 +217,10 @@ def write_run_log(result: SimResult, scenario: Scenario, path: str | Path, batch
                 continue
             pos, vel, sp = result.positions[k].tolist(), result.velocities[k].tolist(), result.setpoints[k].tolist()
             br = result.branch[k].tolist()
+            slots = result.slot[k].tolist() if result.slot is not None else [-1] * n
             for j, uid in enumerate(result.ids):
                 w.write_payload(state_keys[j], wire.UavState(t=t, id=uid, x=pos[j][0], y=pos[j][1], vx=vel[j][0],
                                                              vy=vel[j][1], mode="SIM", armed=True), t)
                 w.write_payload(setpoint_keys[j], wire.Setpoint(t=t, id=uid, vx=sp[j][0], vy=sp[j][1],
-                                                                branch=wire.BRANCH_NAMES[br[j]]), t)
+                                                                branch=wire.BRANCH_NAMES[br[j]], slot=slots[j]), t)
     return Path(path)

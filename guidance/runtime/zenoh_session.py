@@ -11,6 +11,11 @@ Why client and not peer by default: two peers that reach each other only through
 of the same router do. A client waits up to ``CONNECT_TIMEOUT_MS`` for its router, so the
 parts may start in any order.
 See ``docs/zenoh.md`` for multi-host set-ups (``zenohd`` or a Python router).
+
+File paths in a config file (TLS certificates and keys, the password dictionary) are
+relative to the file's directory, and a refused session says why in one line (bad
+certificate, unknown CA, certificate required, wrong password, name mismatch; see
+``docs/security.md``).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from typing import Any
 import zenoh
 
 from guidance.runtime.ports import free_tcp_port
+from guidance.runtime.security.files import load_config
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -59,7 +65,7 @@ def build_config(
     inserts: list[str] | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config with scouting off and explicit endpoints."""
-    cfg = zenoh.Config.from_file(str(file)) if file else zenoh.Config()
+    cfg = load_config(file) if file else zenoh.Config()
     if not file or mode:
         cfg.insert_json5("mode", json.dumps(mode or DEFAULT_MODE))
     if (mode or DEFAULT_MODE) == "client" and not file:
@@ -92,12 +98,18 @@ def config_from_args(args: argparse.Namespace, scenario: Any | None = None) -> z
     return build_config(mode, connect, listen, file, getattr(args, "cfg", None))
 
 
-def router_config(listen: list[str]) -> zenoh.Config:
-    """A router in this process: listens on ``listen``, no scouting, no gossip."""
-    cfg = zenoh.Config()
+def router_config(listen: list[str] | None, file: str | Path | None = None) -> zenoh.Config:
+    """A router in this process: listens on ``listen``, no scouting, no gossip.
+
+    ``file``: a router config (e.g. the secure profile's ``router.json5``: mutual TLS, access
+    control) whose own endpoints are used where ``listen`` is None.
+    """
+    cfg = load_config(file) if file else zenoh.Config()
     cfg.insert_json5("mode", '"router"')
-    cfg.insert_json5("listen/endpoints", json.dumps(listen))
-    cfg.insert_json5("connect/endpoints", "[]")
+    if listen is not None or not file:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen or []))
+    if not file:
+        cfg.insert_json5("connect/endpoints", "[]")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     return cfg
@@ -113,9 +125,27 @@ class SessionError(RuntimeError):
 def open_session(cfg: zenoh.Config) -> zenoh.Session:
     """Open a session; the caller closes it on every path (``with`` or ``close()``).
 
-    Raises :class:`SessionError` (one line: why) instead of Zenoh's ``ZError``.
+    Raises :class:`SessionError` (one line: why) instead of Zenoh's ``ZError``, which says
+    only "Unable to connect" for every refusal: the cause is found by
+    :func:`guidance.runtime.security.diagnose.refusal_reason`.
     """
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
-        raise SessionError(f"cannot open the Zenoh session: {exc}") from None
+        from guidance.runtime.security.diagnose import refusal_reason  # cryptography: only on this path
+
+        text = " ".join(str(exc).split())
+        reason = refusal_reason(cfg, text)
+        where = _connect_endpoints(cfg)
+        raise SessionError(f"cannot open the Zenoh session: {reason} ({where})" if reason
+                           else f"cannot open the Zenoh session: {text}") from None
+
+
+def _connect_endpoints(cfg: zenoh.Config) -> str:
+    try:
+        eps = json.loads(cfg.get_json("connect/endpoints"))
+    except (zenoh.ZError, ValueError):
+        return "no endpoint"
+    if isinstance(eps, dict):
+        eps = [e for v in eps.values() for e in (v or [])]
+    return ", ".join(map(str, eps)) or "no endpoint"

@@ -1,8 +1,16 @@
-"""The lifecycle table, the guidance decision and altitude hold (pure)."""
+"""The lifecycle table, the guidance decision, the held setpoint's fade and altitude hold (pure)."""
 
 import pytest
 
-from adapters.lifecycle import PHASES, TRANSITIONS, IllegalTransition, Lifecycle, altitude_hold, guidance_decision
+from adapters.lifecycle import (
+    PHASES,
+    TRANSITIONS,
+    IllegalTransition,
+    Lifecycle,
+    altitude_hold,
+    guidance_decision,
+    held_setpoint_scale,
+)
 
 CONTRACT = ["connecting", "waiting_position", "configuring", "arming", "taking_off", "pre_offboard",
             "entering_offboard", "flying", "hover", "failsafe", "stopping", "landed", "link_lost", "error"]
@@ -63,3 +71,21 @@ def test_altitude_hold():
     assert altitude_hold(10.2, 10.0, kp=2.0) == pytest.approx(0.4)
     assert altitude_hold(0.0, 10.0, vz_max=1.5) == -1.5  # limited
     assert altitude_hold(30.0, 10.0, vz_max=1.5) == 1.5
+
+
+def test_a_held_setpoint_fades_linearly_to_zero_by_stale_s():
+    """Full until a newer setpoint was due (hold_s), then linear to zero at stale_s, where hover takes over:
+    a vehicle closing on a neighbour when guidance went silent no longer closes at full speed for stale_s
+    (docs/faults.md, the partition)."""
+    hold, stale = 0.06, 0.5
+    assert held_setpoint_scale(0.0, hold, stale) == 1.0
+    assert held_setpoint_scale(hold, hold, stale) == 1.0  # the daemon's own period (with jitter): untouched
+    assert held_setpoint_scale((hold + stale) / 2, hold, stale) == pytest.approx(0.5)
+    assert held_setpoint_scale(0.39, hold, stale) == pytest.approx(0.25)
+    assert held_setpoint_scale(stale, hold, stale) == 0.0
+    assert held_setpoint_scale(5.0, hold, stale) == 0.0
+    ages = [k * 0.01 for k in range(60)]
+    scales = [held_setpoint_scale(a, hold, stale) for a in ages]
+    assert all(b <= a for a, b in zip(scales, scales[1:]))  # never back up while it is held
+    # A daemon period at or beyond stale_s leaves nothing to fade: the full setpoint until it is stale.
+    assert held_setpoint_scale(0.49, 0.6, stale) == 1.0 and held_setpoint_scale(0.51, 0.6, stale) == 0.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import zenoh
 
 from adapters.zenoh_io import ZenohIO
@@ -85,4 +86,36 @@ def test_states_statuses_and_alive_tokens(session_factory):
     finally:
         for s in subs:
             s.undeclare()
+        io.close()
+
+
+def test_absurd_setpoints_that_pass_decoding_are_dropped_and_counted(session_factory, caplog):
+    """Faster than 1.5 x the vehicle's limit (yet below the wire's 1000 m/s), or stamped a day ahead: dropped,
+    counted, logged once per key and reason; a good one after them is taken, and so is one a hair over the
+    limit (a setpoint saturated at law.v_max == speed_max_mps after the wire's rounding)."""
+    io = ZenohIO(session_factory(), PREFIX, [1, 2], max_speed_mps=12.0)
+    pub = session_factory()
+    k = Keys(PREFIX)
+    try:
+        time.sleep(0.3)
+        now = time.time()
+        for _ in range(3):
+            pub.put(k.setpoint(1), wire.encode(wire.Setpoint(t=now, id=1, vx=999.0, vy=0.0, branch="tracking")))
+        pub.put(k.setpoint(1), wire.encode(wire.Setpoint(t=now, id=1, vx=13.0, vy=13.0, branch="tracking")))  # 18.4
+        pub.put(k.setpoint(2), wire.encode(wire.Setpoint(t=now + 2 * 86400, id=2, vx=0.1, vy=0.0, branch="tracking")))
+        batch = wire.SetpointBatch(t=now, ids=[1, 2], vx=[500.0, 0.2], vy=[0.0, 0.0], branch=[0, 0],
+                                   input_age_s=[0.0, 0.0])
+        pub.put(k.setpoint_batch("shard0"), wire.encode(batch))
+        assert wait_until(lambda: 2 in io.setpoints, 3.0, 0.01)  # the batch's good column is taken
+        assert wait_until(lambda: io.drops["absurd_speed"] == 5 and io.drops["absurd_future"] == 1, 3.0, 0.01), io.drops
+        assert 1 not in io.setpoints and io.setpoints[2].vx == 0.2 and io.received == 1
+        warned = [r for r in caplog.records if "setpoint dropped" in r.getMessage()]
+        assert len(warned) == 3  # speed on setpoint/1, future on setpoint/2, speed on setpoints/shard0
+        pub.put(k.setpoint(1), wire.encode(wire.Setpoint(t=time.time(), id=1, vx=11.9, vy=0.0, branch="tracking")))
+        assert wait_until(lambda: 1 in io.setpoints and io.setpoints[1].vx == 11.9, 3.0, 0.01)
+        over = float(np.nextafter(12.0, 13.0))  # saturated at 12 m/s, rounded up by one ulp
+        pub.put(k.setpoint(1), wire.encode(wire.Setpoint(t=time.time(), id=1, vx=over, vy=0.0, branch="tracking")))
+        assert wait_until(lambda: io.setpoints[1].vx == over, 3.0, 0.01), io.drops
+        assert io.drops["absurd_speed"] == 5
+    finally:
         io.close()

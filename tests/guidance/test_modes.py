@@ -60,7 +60,7 @@ def test_modes_are_deterministic(mode: str, n: int) -> None:
     np.testing.assert_array_equal(a.slot, b.slot)
     assert np.hypot(*a.setpoints.T).max() <= P.v_max * (1 + 1e-12)
     if mode == "slots":
-        assert sorted(a.slot.tolist()) == list(range(n))  # a permutation: one agent per slot
+        assert np.unique(a.slot).size == n  # one agent per slot (lattice indices; obstacles block some)
 
 
 def test_comoving_is_the_target_velocity_plus_the_paper_repulsion() -> None:
@@ -71,10 +71,47 @@ def test_comoving_is_the_target_velocity_plus_the_paper_repulsion() -> None:
     rep = paper.branch == law.REPELLING
     assert rep.any() and (~rep).any()
     np.testing.assert_array_equal(got.setpoints[~rep], paper.setpoints[~rep])  # tracking: the paper's command
-    want = raw.setpoints[rep] + tv
+    u = raw.setpoints.copy()
+    u[rep] += tv  # 3.2 in the target's frame, then the safety layer's cuts
+    u = modes.keep_apart(modes.keep_clear(u, q, obs, modes.CLEARANCE_FLOOR * P.rho0), q, P.r)
+    want = u[rep]
     speed = np.hypot(*want.T)
     want = np.where((speed > P.v_max)[:, None], want * (P.v_max / speed)[:, None], want)
     np.testing.assert_allclose(got.setpoints[rep], want, rtol=0, atol=1e-12)
+
+
+def test_keep_apart_bounds_every_close_pair_closing_rate_in_any_frame() -> None:
+    rng = np.random.default_rng(7)
+    q = rng.uniform(-6.0, 6.0, (80, 2))
+    u = rng.normal(0.0, 4.0, (80, 2))
+    got = modes.keep_apart(u, q, P.r)
+    i, j = law.close_pairs(q, P.r)
+    assert i.size > 20
+    n = q[j] - q[i]
+    d = np.hypot(*n.T)
+    n /= d[:, None]
+    closing = ((got[i] - got[j]) * n).sum(axis=1)
+    limit = 2.0 * (d - modes.SEPARATION_FLOOR * P.r)  # _APART_RATE = 1/s
+    before = ((u[i] - u[j]) * n).sum(axis=1)
+    assert (before > limit + 0.1).sum() > 5  # the cut had work to do
+    assert (closing <= limit + 0.05).mean() > 0.9  # a few rounds settle nearly every pair...
+    assert (closing - limit).max() < 0.5 * (before - limit).max()  # ...and the worst one by more than half
+    # A relative speed: the same cut in every frame.
+    np.testing.assert_allclose(modes.keep_apart(u + [3.0, -2.0], q, P.r), got + [3.0, -2.0], atol=1e-12)
+    far = q * 10.0  # nobody closer than r: untouched
+    np.testing.assert_array_equal(modes.keep_apart(u, far * 10.0, P.r), u)
+
+
+def test_an_obstacle_pressing_an_agent_into_a_neighbour_moves_the_neighbour_on() -> None:
+    # Agent 0 sits 1 m off an obstacle coming at 2 m/s; agent 1 is 1.6 m beyond it, in the way.
+    obs = np.array([[0.0, 0.0, 2.0, 0.0, 3.0]])
+    q = np.array([[4.0, 0.0], [5.6, 0.0]])
+    res = modes.evaluate(q, np.array([30.0, 0.0]), np.zeros(2), obs, P, "comoving")
+    assert (res.branch == law.REPELLING).all()
+    u = res.setpoints
+    assert u[0, 0] >= 2.0 - 1e-9  # not caught by the obstacle (it backs off at least as fast)...
+    assert u[0, 0] - u[1, 0] <= 2.0 * (1.6 - modes.SEPARATION_FLOOR * P.r) + 1e-9  # ...nor driven into agent 1
+    assert u[1, 0] > 0.0  # agent 1 makes room
 
 
 def test_slots_track_each_agent_to_its_slot_with_the_paper_law() -> None:
@@ -97,7 +134,8 @@ def test_slots_track_each_agent_to_its_slot_with_the_paper_law() -> None:
     np.testing.assert_allclose(res.setpoints[4], one.setpoints[0], rtol=0, atol=1e-12)
     # ... and no slot is left inside the obstacle's influence band: the lattice's next points replace them.
     clearance = np.hypot(*(res.slot_pos - obs[0, :2]).T) - obs[0, 4]
-    assert clearance.min() > P.rho0 and sorted(res.slot.tolist()) == list(range(19))
+    assert clearance.min() > P.rho0 and np.unique(res.slot).size == 19
+    assert res.slot.max() >= 19  # blocked lattice points were replaced by farther ones
     # A slot assignment ignores the target's motion: the same swarm shifted with the target keeps its slots.
     shifted = modes.evaluate(q + 37.5, tp + 37.5, tv, np.zeros((0, 5)), P, "slots")
     np.testing.assert_array_equal(shifted.slot, order)
@@ -241,6 +279,69 @@ def test_lag3_criteria_pass_as_shipped_and_bite(off, fails) -> None:
         assert s["passed"] is False and not s["criteria"][fails]["passed"], s["criteria"]
 
 
+def test_slot_assigner_keeps_slots_between_solves_and_solves_at_a_bounded_rate() -> None:
+    q, tp, tv, obs = _state(30, seed=5, box=15.0)
+    ids = list(range(101, 131))
+    a = modes.SlotAssigner(period_s=1.0)
+    prev, due = a.before(ids, 0.0)
+    assert due and (prev == -1).all()
+    first = modes.evaluate(q, tp, tv, obs, P, "slots", previous=prev, resolve=due)
+    a.after(ids, first.slot, due, 0.0)
+    # 0.5 s later the agents have swapped places: within the period nobody changes slot...
+    swapped = q[::-1].copy()
+    prev, due = a.before(ids, 0.5)
+    assert not due
+    np.testing.assert_array_equal(prev, first.slot)
+    held = modes.evaluate(swapped, tp, tv, obs, P, "slots", previous=prev, resolve=due)
+    np.testing.assert_array_equal(held.slot, first.slot)
+    a.after(ids, held.slot, due, 0.5)
+    # ...once it is over, the assignment is solved again and follows them.
+    prev, due = a.before(ids, 1.0)
+    assert due
+    solved = modes.evaluate(swapped, tp, tv, obs, P, "slots", previous=prev, resolve=due)
+    fresh = modes.evaluate(swapped, tp, tv, obs, P, "slots").slot
+    assert (solved.slot != first.slot).sum() > 20 and (solved.slot == fresh).mean() > 0.8  # hysteresis keeps a few
+    # Deterministic in (inputs, previous, resolve): what check recomputes from the daemon's record.
+    again = modes.evaluate(swapped.copy(), tp, tv, obs, P, "slots", previous=prev.copy(), resolve=due)
+    np.testing.assert_array_equal(again.setpoints, solved.setpoints)
+    # A new agent (no previous slot) forces a solve even inside the period.
+    prev = prev.copy()
+    prev[3] = -1
+    forced = modes.evaluate(swapped, tp, tv, obs, P, "slots", previous=prev, resolve=False)
+    assert np.unique(forced.slot).size == 30
+
+
+def test_hysteresis_keeps_a_slot_against_a_marginal_gain() -> None:
+    offsets = modes.lattice_offsets(2, 2.75)  # the centre and one neighbour 2.75 m east
+    rel = np.array([[1.45, 0.0], [1.30, 0.0]])  # agent 0 slightly nearer the east slot...
+    fresh = modes.assign_slots(rel, offsets)
+    assert fresh.tolist() == [1, 0]
+    kept = modes.assign_slots(rel, offsets, previous=np.array([0, 1]), resolve=True)
+    assert kept.tolist() == [0, 1]  # ...but not by enough to move both agents
+    far = np.array([[2.7, 0.0], [0.1, 0.0]])
+    assert modes.assign_slots(far, offsets, previous=np.array([0, 1]), resolve=True).tolist() == [1, 0]
+
+
+@pytest.mark.parametrize(("tau", "option"), [(1.0, True), (1.0, False)])
+def test_lag20_holds_a_lagging_swarm_with_the_option_and_fails_without(tau: float, option: bool) -> None:
+    """lag-20: 20 copters, 1.0 s lag, 2.5 m/s^2, 150 ms latency, a 3 m/s crossing obstacle (docs/swarm-modes.md)."""
+    from guidance.offline.analysis import series_from_sim, summarize
+
+    sc = load_scenario("lag-20")
+    sc = msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=22.0))  # past the crossing (t = 15 s)
+    if not option:
+        sc = msgspec.structs.replace(sc, law=msgspec.structs.replace(sc.law, lag_s=None, accel_mps2=None))
+    res = simulate(sc)
+    exact = {"min_separation_m": res.min_separation_m, "min_clearance_m": res.min_clearance_m,
+             "capture_time_s": res.capture_time_s}
+    s = summarize(series_from_sim(res), sc.criteria, sc.run.capture_radius_m, exact=exact)
+    if option:
+        assert s["passed"] is True, s["criteria"]
+        assert res.min_separation_m >= 0.4 * sc.law.r and res.min_clearance_m > 0.0
+    else:  # the paper's law alone: collisions and obstacle contact
+        assert not s["criteria"]["min_separation_m"]["passed"] and not s["criteria"]["min_clearance_m"]["passed"]
+
+
 def test_a_moving_target_reassigns_no_slot_in_the_sector_split_either():
     """Above the dense limit the agents and slots are split into angular sectors; the sectors are taken about
     each set's own centroid, so a target that moves while the agents stay put re-assigns no slot (the bearing
@@ -254,3 +355,16 @@ def test_a_moving_target_reassigns_no_slot_in_the_sector_split_either():
     after = assign_slots(agents - np.array([0.5, 0.3]), offsets)
     assert sorted(before.tolist()) == list(range(400))
     assert np.array_equal(before, after)
+
+
+def test_the_law_takes_a_target_per_agent() -> None:
+    q, tp, tv, obs = _state(25, seed=9)
+    targets = tp + np.random.default_rng(2).normal(0.0, 5.0, (25, 2))
+    vels = np.random.default_rng(3).normal(0.0, 1.0, (25, 2))
+    p = dataclasses.replace(P, r=1e-300)  # no neighbours: law 3.1 for every agent
+    got = law.evaluate(q, targets, vels, obs, p)
+    for i in range(25):
+        one = law.evaluate(q[i:i + 1], targets[i], vels[i], obs, p)
+        np.testing.assert_array_equal(got.setpoints[i], one.setpoints[0])
+    with pytest.raises(ValueError, match="target_pos"):
+        law.evaluate(q, targets[:3], tv, obs, p)

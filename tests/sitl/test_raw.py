@@ -272,7 +272,8 @@ def test_fault_latency(scenario_path):
             c.collect(0.3)
             t0 = time.monotonic()
             c.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
-            ack = c.wait("COMMAND_ACK", 2.0)
+            # wait_ready's REQUEST_MESSAGE ACKs may still be on their way (0.3 s round trip): the ARM's own
+            ack = c.wait("COMMAND_ACK", 2.0, cond=lambda m: m.command == 400)
             rtt = time.monotonic() - t0
             assert ack is not None and ack.result == 0
             assert 0.29 <= rtt <= 0.8  # 0.15 s each way

@@ -187,6 +187,60 @@ def test_signing_both_directions():
         link.close()
 
 
+def test_signed_fast_velocity_packet_is_pymavlink_bytes_on_one_timestamp_stream():
+    """Signed, the fast setpoint is pymavlink's signed packet byte for byte, and both count one timestamp on.
+
+    MAVLink signing (mavlink.io, Message Signing): the timestamp must rise on every packet of a
+    (sysid, compid, link id) stream, so the fast path signs on pymavlink's own signing state.
+    """
+    port = free_udp_port()
+    link = PymavlinkLink(parse_url(f"udpin:127.0.0.1:{port}"), signing_key=KEY)
+    link.open()
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    peer.setup_signing(KEY, sign_outgoing=True, allow_unsigned_callback=None)
+    try:
+        px4_heartbeat(peer)
+        assert poll(link, lambda: link.telem.sysid == 3)
+        assert link._fast_out and not link._gpi_direct  # a signed link's input is verified by pymavlink
+        mav = link.conn.mav
+        for k in range(20):
+            ts = mav.signing.timestamp
+            ours = link.velocity_packet(1000 + k, 0.5 * k, -1.0, 0.25)
+            assert mav.signing.timestamp == ts + 1
+            mav.signing.timestamp = ts
+            ref = mav.set_position_target_local_ned_encode(1000 + k, 3, link._compid, mavlink.MAV_FRAME_LOCAL_NED,
+                                                           TYPE_MASK_VELOCITY, 0, 0, 0, 0.5 * k, -1.0, 0.25,
+                                                           0, 0, 0, 0, 0).pack(mav)
+            assert ours == ref and mav.signing.timestamp == ts + 1
+        # Sent, they verify at a peer that takes signed packets only, with rising timestamps.
+        for _ in range(5):
+            link.send_velocity(1.0, 0.0, 0.0)
+        got = [recv(peer, "SET_POSITION_TARGET_LOCAL_NED") for _ in range(5)]
+        assert all(m is not None and m._signed for m in got)
+        assert peer.mav.signing.goodsig_count >= 5 and peer.mav.signing.badsig_count == 0
+    finally:
+        peer.close()
+        link.close()
+
+
+def test_other_sysid_packets_and_garbage_are_counted(pair):
+    """Every datagram leaves a trace: decoded (``received``), skipped, or ``Telemetry.rejected``."""
+    link, peer = pair
+    px4_heartbeat(peer)
+    assert poll(link, lambda: link.telem.sysid == 3)
+    other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{link.url.port}", source_system=9, source_component=1)
+    try:
+        r0 = link.telem.rejected
+        other.mav.global_position_int_send(1, 2, 3, 4, 5, 6, 7, 8, 9)
+        other.mav.command_ack_send(400, 0)
+        assert poll(link, lambda: link.telem.rejected == r0 + 2)
+        assert link.telem.pos_count == 0
+        other.write(b"\xfd\x09garbage that is no packet")
+        assert poll(link, lambda: link.telem.rejected > r0 + 2)
+    finally:
+        other.close()
+
+
 def test_fast_velocity_packet_is_pymavlink_bytes(pair):
     """The directly packed setpoint equals pymavlink's encode + pack at the same seq, for many values."""
     link, peer = pair

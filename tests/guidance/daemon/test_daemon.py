@@ -98,20 +98,23 @@ class Collector:
 class World:
     """Publishes states, the target and obstacles as bridges and the world would."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, stamp=time.time) -> None:  # noqa: ANN001
+        """stamp: the senders' clock (Unix s); a test that moves the daemon's clock moves this one with it,
+        or the daemon sees samples a queue held back (freshness.QueueLateness)."""
         self.s = session
         self.k = keys
+        self.stamp = stamp
 
     def states(self, ids, pos, vel) -> None:
         for i, p, v in zip(ids, np.asarray(pos).tolist(), np.asarray(vel).tolist()):
-            self.s.put(self.k.state(i), wire.encode(wire.UavState(t=time.time(), id=int(i), x=p[0], y=p[1], vx=v[0], vy=v[1])),
+            self.s.put(self.k.state(i), wire.encode(wire.UavState(t=self.stamp(), id=int(i), x=p[0], y=p[1], vx=v[0], vy=v[1])),
                        encoding=wire.encoding_of(wire.UavState))
 
     def target(self, x, y, vx, vy) -> None:
-        self.s.put(self.k.target, wire.encode(wire.Target(t=time.time(), x=x, y=y, vx=vx, vy=vy)))
+        self.s.put(self.k.target, wire.encode(wire.Target(t=self.stamp(), x=x, y=y, vx=vx, vy=vy)))
 
     def obstacle(self, name, x, y, vx, vy, radius) -> None:
-        self.s.put(self.k.obstacle(name), wire.encode(wire.ObstacleState(t=time.time(), name=name, x=x, y=y, vx=vx, vy=vy, radius=radius)))
+        self.s.put(self.k.obstacle(name), wire.encode(wire.ObstacleState(t=self.stamp(), name=name, x=x, y=y, vx=vx, vy=vy, radius=radius)))
 
 
 def wait_subscribed(net: zenoh.Session, *daemons: GuidanceDaemon) -> None:
@@ -221,8 +224,8 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
     sc = scenario_for_test(stale_s=0.5, target_stale_s=100.0)
     keys = Keys(sc.prefix)
     net = sessions()
-    world = World(net, keys)
     clock = SettableClock(1000.0)
+    world = World(net, keys, stamp=lambda: clock.t + 1.7e9)  # the senders' clock runs with the daemon's
     token = net.liveliness().declare_token(keys.alive_uav(1))  # UAV 1's link is up...
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
         wait_subscribed(net, d)
@@ -254,7 +257,9 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
         clock.t = 1001.05  # 1.05 s > 2 x stale_s: dropped, with its liveliness in the log
         with caplog.at_level(logging.ERROR, logger="guidance.daemon"):
             r = d.tick_once()
-        assert r.law_ids.tolist() == [2, 3] and r.ids.tolist() == [2, 3]
+        # no longer guided, but still a neighbour, frozen where its state dead-reckoned to 2 x stale_s puts it
+        assert r.law_ids.tolist() == [1, 2, 3] and r.ids.tolist() == [2, 3]
+        np.testing.assert_allclose(r.positions[0], pos[0] + vel[0] * 1.0, rtol=0, atol=1e-12)
         assert any("UAV 1" in m and "DROPPED" in m and "still present" in m for m in caplog.messages)
         assert d.metrics()["uavs_dropped"] == 1 and d.metrics()["uavs_live"] == 2
         token.undeclare()

@@ -131,7 +131,9 @@ def test_daemon_and_check_select_and_dead_reckon_the_same_rows(tmp_path: Path, t
     w.close()
     ids, q, target_row, obstacles = _inputs_at(NOW, _collect(read_run_log(path)), sc.guidance)
 
-    assert r.law_ids.tolist() == ids and sorted(ids) == [1, 2, 3, 4, 5]  # the same rows, in the same order
+    # the same rows, in the same order: 6 and 7 are dropped (not guided) but stay stationary neighbours (GHOST_S)
+    assert r.law_ids.tolist() == ids and sorted(ids) == [1, 2, 3, 4, 5, 6, 7]
+    assert sorted(r.ids.tolist()) == [1, 2, 3, 4, 5] or r.reason
     assert sorted(r.extrapolated_ids.tolist()) == [4, 5]
     np.testing.assert_array_equal(r.positions, q)  # bit for bit, dead-reckoned rows included
     # The daemon keeps obstacles in the order first heard, check by name: compare them by name.

@@ -1,4 +1,4 @@
-"""The shipped paper and crossing scenarios: their criteria pass, and fail with avoidance off.
+"""The shipped paper-scale scenarios: their criteria pass, and fail with avoidance off.
 
 A criterion that lets a broken law pass is a defect: each scenario is run offline as
 shipped and with obstacle avoidance off (xi2 = 1e-9), neighbour avoidance off (r = 0.005 m)
@@ -25,7 +25,7 @@ from guidance.offline.analysis import (
 )
 from guidance.offline.simulate import simulate
 
-SCENARIOS = ["paper-4.1", "paper-4.2a", "paper-4.2b", "paper-4.2c", "crossing"]
+SCENARIOS = ["paper-4.1", "paper-4.2a", "paper-4.2b", "paper-4.2c", "crossing", "track-csv"]
 OFF = {"obstacle": {"xi2": 1e-9}, "neighbour": {"r": 0.005}, "both": {"xi2": 1e-9, "r": 0.005}}
 
 
@@ -48,9 +48,11 @@ def failed(summary: dict) -> set[str]:
 def test_shipped_scenario_passes_criteria_that_bite(name: str) -> None:
     sc = load_scenario(name)
     c = sc.criteria
-    # Every criterion says something: separation at least 0.3 r, a clearance floor well above
-    # zero where there is an obstacle, every agent's final distance bounded.
-    assert c.min_separation_m is not None and c.min_separation_m >= 0.3 * sc.law.r - 1e-12
+    # Every criterion says something: separation at least 0.2 r (paper-4.2c, whose obstacle
+    # presses two agents together live; the others 0.3 r), 10 times what neighbour avoidance
+    # off gives; a clearance floor well above zero where there is an obstacle; every agent's
+    # final distance bounded.
+    assert c.min_separation_m is not None and c.min_separation_m >= 0.2 * sc.law.r - 1e-12
     assert c.max_final_distance_m is not None
     if sc.obstacles:
         assert c.min_clearance_m is not None and c.min_clearance_m >= 0.05
@@ -66,7 +68,7 @@ def test_neighbour_avoidance_off_fails(name: str) -> None:
 
 
 # Every shipped scenario with an obstacle but paper-4.2b (see the test after next); paper-4.1 has none.
-@pytest.mark.parametrize("name", ["paper-4.2a", "paper-4.2c", "crossing"])
+@pytest.mark.parametrize("name", ["paper-4.2a", "paper-4.2c", "crossing", "track-csv"])
 def test_obstacle_avoidance_off_fails(name: str) -> None:
     s = run(name, "obstacle")
     assert s["passed"] is False
@@ -193,3 +195,22 @@ def test_log_positions_are_interpolated_between_their_own_samples(tmp_path: Path
     assert np.isnan(series.positions[0, 0]).all()  # before its first sample: unknown
     e = track_min_separation(series)
     assert e is not None and e.value == pytest.approx(0.03, abs=1e-9) and e.t == pytest.approx(0.5, abs=1e-9)
+
+
+@pytest.mark.parametrize("n", [30, 120])  # dense blocks; KD-tree candidates (above 48 agents)
+def test_closest_approach_at_a_lone_sample_between_nans_is_found(n: int) -> None:
+    # Agent 4 is heard once only, 0.05 m from agent 5 (unknown, NaN, before and after): no
+    # interval has both its ends known, and each counts its known end.
+    rng = np.random.default_rng(3)
+    k = 30
+    q = np.cumsum(rng.normal(0.0, 0.05, size=(k, n, 2)), axis=0) + (np.arange(n)[:, None] * 5.0)[None]
+    q[19, 3] = q[19, 4] + [0.05, 0.0]
+    q[20:, 3] = q[:19, 3] = np.nan
+    e = track_min_separation(_series(np.arange(k) * 0.1, q))
+    assert e is not None and e.uavs == (4, 5)
+    i, j = np.triu_indices(n, k=1)
+    d = q[:, i] - q[:, j]
+    brute, _ = segment_min(d[:-1], d[1:])
+    want = min(float(np.nanmin(brute)), float(np.nanmin(np.hypot(d[..., 0], d[..., 1]))))
+    assert want <= 0.05 + 1e-12
+    assert e.value == pytest.approx(want, abs=1e-12)

@@ -161,7 +161,7 @@ def test_plot_and_summary_commands(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "guidance", "-q", "summary", str(log_path), "--json"],
                           capture_output=True, text=True, timeout=120)
     s = json.loads(proc.stdout)
-    assert proc.returncode == 0 and s["passed"] is True and len(s["final_distance_m"]) == 5
+    assert proc.returncode == 0 and s["passed"] is True and len(s["final_distance_m"]) == 3  # crossing: 3 agents
 
 
 def test_plot_of_a_non_log_is_a_clear_error(tmp_path: Path) -> None:

@@ -359,11 +359,13 @@ def test_csv_and_geodetic_csv_tracks_drive_simulate(tmp_path: Path) -> None:
     for name in ("track-csv", "track-geo"):
         out = tmp_path / f"{name}.mcap"
         p = _run_cli("-q", "simulate", str(tmp_path / f"{name}.toml"), "--json", "--no-progress", "--out", str(out))
-        assert p.returncode == 0, p.stderr
+        # 0 or 1: half the shipped run ends mid-curve, where the criteria need not hold (the full
+        # run's are checked in tests/guidance/offline/test_criteria.py); never a usage error.
+        assert p.returncode in (0, 1), p.stderr
         results[name] = json.loads(p.stdout)
         assert out.is_file()
     a_sum, b_sum = results["track-csv"], results["track-geo"]
-    assert a_sum["passed"] and b_sum["passed"]
+    assert a_sum["criteria"].keys() == b_sum["criteria"].keys() and a_sum["passed"] == b_sum["passed"]
     # The same path through two formats: the runs agree to the geodetic round trip.
     assert b_sum["final_distance_m"] == pytest.approx(a_sum["final_distance_m"], abs=5e-3)
     assert a_sum["min_separation_m"] == pytest.approx(b_sum["min_separation_m"], abs=5e-3)
