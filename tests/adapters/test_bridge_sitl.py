@@ -93,7 +93,10 @@ def test_five_px4_vehicles_fly_follow_hover_hold_resume_and_land(tmp_path, zenoh
         assert rc == 0, st.describe()
         for u in st.ids:
             assert st.phases[u][-2:] == ["stopping", "landed"], st.phases[u]
-            assert -st.truth_pos(u)[2] < 0.1
+        # The bridge calls a landing done below 0.2 m (or disarmed) and exits; the autopilot's LAND goes on to
+        # touchdown by itself: each vehicle reaches the ground within a few seconds without the bridge.
+        assert wait_until(lambda: all(-st.truth_pos(u)[2] < 0.1 for u in st.ids), 5.0), \
+            [st.truth_pos(u) for u in st.ids]
         assert wait_until(lambda: not st.alive, 2.0)
         assert "hover 1 s, then land" in st.bridge.log_text()
     finally:

@@ -46,8 +46,12 @@ def _up_and_check(scenario: str, out: Path) -> tuple[dict, dict]:
     return s, json.loads(chk.stdout)
 
 
+# One live run per mode would cost a minute of the suite each: mode "slots" through the daemon, its
+# shards and its slot on the wire are tests/guidance/daemon/test_daemon.py's
+# (test_a_swarm_mode_over_zenoh_equals_the_mode_and_shards_agree), over real Zenoh; here, comoving and
+# the lag option fly the whole live stack. The slots branch below stays for a run by hand
+# (swarm-20 in slots mode, measured live: passed, 20 distinct slots on the wire, check exact).
 @pytest.mark.parametrize(("name", "law_lines", "duration_s"), [
-    ("swarm-20", 'mode = "slots"', 20.0),
     # lag-20 ships with the lag option (lag_s, accel_mps2) on, and the stand-in lags 1.0 s at 2.5 m/s^2
     ("lag-20", 'mode = "comoving"', 24.0),
 ])

@@ -360,7 +360,8 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
         assert ra.ids.tolist() == list(range(1, 31)) and rb.ids.tolist() == list(range(31, 61))
         sharded = out.wait_tick(5.0, ids)
     for i in ids:
-        assert (sharded[i].vx, sharded[i].vy, sharded[i].branch) == (single[i].vx, single[i].vy, single[i].branch)
+        assert (sharded[i].vx, sharded[i].vy, sharded[i].branch, sharded[i].slot) == \
+            (single[i].vx, single[i].vy, single[i].branch, single[i].slot)
 
 
 def test_a_duplicate_claim_is_refused(sessions):
@@ -603,6 +604,9 @@ def test_a_swarm_mode_over_zenoh_equals_the_mode_and_shards_agree(sessions, mode
     for k, i in enumerate(ids):
         assert (single[i].vx, single[i].vy) == tuple(expected.setpoints[k].tolist())
         assert single[i].branch == law.BRANCH_NAMES[expected.branch[k]]
+        assert single[i].slot == int(expected.slot[k])  # the slot on the wire (-1 outside mode slots)
+    if mode == "slots":
+        assert len({single[i].slot for i in ids}) == len(ids) and min(single[i].slot for i in ids) >= 0
     a = GuidanceDaemon(sc, sessions(), uav_ids=range(1, 31), clock=clock, claim_timeout_s=0.2)
     b = GuidanceDaemon(sc, sessions(), uav_ids=range(31, 61), shard="upper", clock=clock, claim_timeout_s=0.2)
     with a, b:
@@ -613,4 +617,5 @@ def test_a_swarm_mode_over_zenoh_equals_the_mode_and_shards_agree(sessions, mode
         b.tick_once(t=5.0)
         sharded = out.wait_tick(5.0, ids)
     for i in ids:
-        assert (sharded[i].vx, sharded[i].vy, sharded[i].branch) == (single[i].vx, single[i].vy, single[i].branch)
+        assert (sharded[i].vx, sharded[i].vy, sharded[i].branch, sharded[i].slot) == \
+            (single[i].vx, single[i].vy, single[i].branch, single[i].slot)
