@@ -328,6 +328,16 @@ def test_stale_obstacle_is_extrapolated_then_removed(sessions):
 
 
 # ----------------------------------------------------------------------------- shards
+def _one_daemon_tick(sc, sessions, net, out, clock, ids, publish_inputs) -> dict:
+    """One daemon over every UAV: its first tick on the published inputs (60 states, target, obstacle), as received."""
+    with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as one:
+        wait_subscribed(net, one)
+        publish_inputs()
+        expect_within(lambda: received(one) == 62, what="inputs at the single daemon")
+        r = one.tick_once()
+        return out.wait_tick(r.t, ids)
+
+
 def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
     sc = scenario_for_test(stale_s=100.0, target_stale_s=100.0, obstacle_stale_s=100.0, obstacle_expiry_s=100.0)
     keys = Keys(sc.prefix)
@@ -342,12 +352,7 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
         world.target(2.0, -1.0, 0.3, 0.3)
         world.obstacle("o", 0.0, 0.0, 0.5, 0.0, 0.3)
 
-    with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as one:
-        wait_subscribed(net, one)
-        publish_inputs()
-        expect_within(lambda: received(one) == 62, what="inputs at the single daemon")
-        r = one.tick_once()
-        single = out.wait_tick(r.t, ids)
+    single = _one_daemon_tick(sc, sessions, net, out, clock, ids, publish_inputs)
     assert {sp.branch for sp in single.values()} == {"tracking", "repelling"}
     # Stateless: the shards, started afresh on the same inputs, compute the same thing.
     a = GuidanceDaemon(sc, sessions(), uav_ids=range(1, 31), clock=clock, claim_timeout_s=0.2)
@@ -595,12 +600,7 @@ def test_a_swarm_mode_over_zenoh_equals_the_mode_and_shards_agree(sessions, mode
                               **modes.options(sc.law))
     paper = law.evaluate(pos, np.array([2.0, -1.0]), np.array([0.3, 0.3]), obstacles, sc.law_params)
     assert np.abs(expected.setpoints - paper.setpoints).max() > 1e-3  # the mode changes the answer
-    with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as one:
-        wait_subscribed(net, one)
-        publish_inputs()
-        expect_within(lambda: received(one) == 62, what="inputs at the single daemon")
-        r = one.tick_once()
-        single = out.wait_tick(r.t, ids)
+    single = _one_daemon_tick(sc, sessions, net, out, clock, ids, publish_inputs)
     for k, i in enumerate(ids):
         assert (single[i].vx, single[i].vy) == tuple(expected.setpoints[k].tolist())
         assert single[i].branch == law.BRANCH_NAMES[expected.branch[k]]
