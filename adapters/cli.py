@@ -6,9 +6,10 @@ import argparse
 import logging
 
 from guidance.runtime.signals import stop_on_signals
+from guidance.runtime.signing_key import add_signing_key_arguments, signing_key_hex
 from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
-__all__ = ["register", "run", "parse_vehicle_arg", "signing_key_arg"]
+__all__ = ["register", "run", "parse_vehicle_arg"]
 
 log = logging.getLogger("adapters.cli")
 
@@ -25,16 +26,6 @@ def parse_vehicle_arg(text: str) -> tuple[int, str]:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return int(uid), url
-
-
-def signing_key_arg(text: str) -> bytes:
-    """``--signing-key HEX`` -> the 32-byte key (argparse type)."""
-    from guidance.contracts.mavcodec import parse_signing_key
-
-    try:
-        return parse_signing_key(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"signing key: {exc}") from None
 
 
 def register(subparsers) -> None:
@@ -56,10 +47,8 @@ def register(subparsers) -> None:
     p.add_argument("--quiet-streams", action="store_true",
                    help="ask each vehicle (pymavlink) to stop LOCAL_POSITION_NED and ATTITUDE, which the bridge never "
                         "reads (SET_MESSAGE_INTERVAL -1); not when another ground station shares the link")
-    p.add_argument("--signing-key", type=signing_key_arg, metavar="HEX",
-                   help="MAVLink 2 signing key (64 hex characters) for every link, over the scenario's "
-                        "[vehicles] signing_key: sign everything sent, accept only validly signed input "
-                        "(pymavlink back end; MAVSDK cannot sign)")
+    add_signing_key_arguments(p, "sign everything sent, accept only validly signed input, over the scenario's "
+                                 "[vehicles] signing_key (pymavlink back end; MAVSDK cannot sign)")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds (as on SIGTERM)")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -70,13 +59,17 @@ def run(args: argparse.Namespace) -> int:
 
     from adapters.bridge import Bridge
     from adapters.roster import vehicles_from_scenario
-    from guidance.contracts.scenario import load_scenario
+    from guidance.contracts.scenario import ScenarioError, load_scenario
 
     sc = load_scenario(args.scenario, count=args.count)
+    try:
+        key_hex = signing_key_hex(args)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
     changes = {k: v for k, v in (("end_action", args.end_action), ("lost_action", args.lost_action)) if v}
     if changes:
         sc = msgspec.structs.replace(sc, bridge=msgspec.structs.replace(sc.bridge, **changes))
-    specs = vehicles_from_scenario(sc, args.vehicle, backend=args.backend, signing_key=args.signing_key)
+    specs = vehicles_from_scenario(sc, args.vehicle, backend=args.backend, signing_key=bytes.fromhex(key_hex) if key_hex else None)
     if args.only_listed:
         listed = {uid for uid, _ in args.vehicle}
         specs = [s for s in specs if s.uav_id in listed]

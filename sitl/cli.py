@@ -23,6 +23,7 @@ from guidance.contracts.scenario import (
     load_scenario,
 )
 from guidance.runtime.signals import stop_on_signals
+from guidance.runtime.signing_key import add_signing_key_arguments, signing_key_hex
 from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args
 from guidance.runtime.zenoh_session import open_session as open_zenoh_session
 
@@ -81,9 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="arm-ready time after boot, sim s; also caps the GPS fix time (default: [sitl] warmup_s, "
                         "else the flavour's measured default: PX4 2 s, ArduPilot 30 s)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="flavour of every vehicle (default: the scenario's)")
-    p.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing key (64 hex chars): sign everything, "
-                                                       "refuse everything unsigned but RADIO_STATUS/RADIO, and "
-                                                       "replayed or stale signed packets (counted; docs/sitl.md)")
+    add_signing_key_arguments(p, "sign everything, refuse everything unsigned but RADIO_STATUS/RADIO, and "
+                                 "replayed or stale signed packets (counted; docs/sitl.md)")
     world = p.add_mutually_exclusive_group()
     world.add_argument("--no-world", action="store_true", help="do not publish the target and obstacles on Zenoh")
     world.add_argument("--world-only", action="store_true",
@@ -132,6 +132,10 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     from sitl.sim import Simulator
 
     scenario = load_scenario(args.scenario, count=args.count)
+    try:
+        args.signing_key = signing_key_hex(args)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
     if args.world_only:
         return _serve_world_only(args, scenario)
     if args.port_base == 0 and not args.tcp_port_base:

@@ -41,6 +41,8 @@ from guidance.contracts.scenario import (
 from guidance.runtime.ports import free_tcp_port, free_udp_base
 from guidance.runtime.processes import ChildProcess, cli_argv
 from guidance.runtime.signals import stop_on_signals
+from guidance.runtime.signing_key import ENV_VAR as SIGNING_ENV
+from guidance.runtime.signing_key import add_signing_key_arguments, signing_key_hex
 from guidance.runtime.zenoh_session import build_config, open_session, router_config
 
 log = logging.getLogger("guidance.up")
@@ -88,9 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gcs-port", type=int, metavar="P",
                    help="the stand-in also sends every vehicle's MAVLink to UDP 127.0.0.1:P, for QGroundControl "
                         "or MAVProxy (e.g. 14550; --vehicles sitl)")
-    p.add_argument("--signing-key", metavar="HEX",
-                   help="run every MAVLink link signed (MAVLink 2 signing, 64 hex characters): the stand-in and "
-                        "the bridge get the key; unsigned commands and setpoints are refused; --vehicles sitl only (docs/up.md)")
+    add_signing_key_arguments(p, "run every MAVLink link signed: the stand-in and the bridge get the key (through "
+                                 f"${SIGNING_ENV}, never their command lines); unsigned commands and setpoints are "
+                                 "refused; --vehicles sitl only (docs/up.md)")
     p.add_argument("--secure", action="store_true",
                    help="the whole stack over mutual TLS with user/password and default-deny access control, each "
                         "part its own identity (the scenario's [security]; certificates made in the run directory "
@@ -143,13 +145,15 @@ class LocalStack:
         bridge_args = ["--only-listed", *vehicle_args]
         if backend:
             bridge_args += ["--backend", backend]
+        # The parts' environments: the signing key goes there, not on command lines that ps shows every user;
+        # and it is set or cleared for both the stand-in and the bridge, whatever up itself inherited.
+        envs: dict[str, dict[str, str]] = {n: {} for n in self.ORDER}
         if signing_key:  # hex, checked by cmd_up; MAVSDK cannot sign: refused here, before anything starts
             from adapters.roster import vehicles_from_scenario
 
             vehicles_from_scenario(sc, backend=backend, signing_key=bytes.fromhex(signing_key))
-            bridge_args += ["--signing-key", signing_key]
-            if self.vehicles == "sitl":
-                sitl_args += ["--signing-key", signing_key]
+        for n in ("sitl", "bridge"):
+            envs[n][SIGNING_ENV] = signing_key or ""
         z = {n: [*self._identity_args(n), *zenoh_args] for n in self.ORDER}
         argv = {
             "record": cli_argv("-q", "record", scenario_arg, "--out", str(self.run_log), *z["record"]),
@@ -158,7 +162,7 @@ class LocalStack:
             "bridge": cli_argv("bridge", scenario_arg, *count, *bridge_args, *z["bridge"]),
         }
         names = [n for n in self.ORDER if record or n != "record"]
-        self.parts = {n: ChildProcess(argv[n], out_dir / f"{n}.log", name=n) for n in names}
+        self.parts = {n: ChildProcess(argv[n], out_dir / f"{n}.log", name=n, env=envs[n]) for n in names}
         self.view = LiveView(sc)
         self.router: zenoh.Session | None = None
         self.session: zenoh.Session | None = None  # what up's view subscribes through (the router, or secure: "view")
@@ -299,22 +303,19 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ScenarioError("--gcs-port goes with --vehicles sitl (the stand-in sends the GCS link)")
     if args.view is not None and not 0 <= args.view < 65536:
         raise ScenarioError(f"--view {args.view}: expected a TCP port, 0 to 65535")
-    if args.signing_key is not None and args.vehicles != "sitl":
+    try:
+        key_hex = signing_key_hex(args)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    if key_hex is not None and args.vehicles != "sitl":
         # Only the stand-in takes the key from the command line; a real SITL or an external vehicle would
         # stay unsigned (no SETUP_SIGNING is sent) and the signed bridge would drop all its telemetry.
-        raise ScenarioError(f"--signing-key goes with --vehicles sitl: --vehicles {args.vehicles} would stay unsigned "
+        raise ScenarioError(f"a signing key goes with --vehicles sitl: --vehicles {args.vehicles} would stay unsigned "
                             "and the bridge would drop its telemetry (set up signing on the vehicles, then give "
                             "the key as the scenario's vehicles.signing_key)")
-    if args.signing_key is not None:
-        from guidance.contracts.mavcodec import parse_signing_key
-
-        try:
-            parse_signing_key(args.signing_key)
-        except ValueError as exc:
-            raise ScenarioError(f"--signing-key: {exc}") from None
     stack = LocalStack(sc, Path(args.out or _new_run_dir(sc.name)), args.autopilot, args.backend, args.speed_up,
                        vehicles=args.vehicles, sitl_bin=args.sitl_bin, sitl_defaults=args.sitl_defaults,
-                       gcs_port=args.gcs_port, signing_key=args.signing_key, secure=args.secure or None)
+                       gcs_port=args.gcs_port, signing_key=key_hex, secure=args.secure or None)
     failure: str | None = None
     interrupted_st: float | None = None
     live = _status_live(args)

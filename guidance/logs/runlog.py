@@ -24,6 +24,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from guidance.contracts import wire
+from guidance.logs.index_spool import spool_chunk_indexes
 
 __all__ = ["RunLogWriter", "LogSample", "RunLog", "read_run_log", "RunLogError", "METADATA_NAME"]
 
@@ -114,6 +115,7 @@ class RunLogWriter:
         self.prefix = prefix
         self._file: IO[bytes] = open(self.path, "wb")
         self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=512 * 1024)
+        self._index_spool = spool_chunk_indexes(self._writer)  # flat memory over a long run
         self._writer.start(profile=_PROFILE, library="swarm-guidance")
         meta = {"prefix": prefix, "format_version": "2"}
         meta.update(metadata or {})
@@ -228,6 +230,7 @@ class RunLogWriter:
         if not self._closed:
             self._writer.finish()
             self._file.close()
+            self._index_spool.close()
             self._closed = True
 
     def __enter__(self) -> "RunLogWriter":

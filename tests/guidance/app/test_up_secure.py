@@ -26,12 +26,16 @@ from tests.guidance.app.test_up_signed import KEY_HEX, run_up
 
 def test_secure_and_signed_up_paper_4_2a_passes_like_the_open_one(tmp_path: Path) -> None:
     """Both halves of the secure stack in one run (each live run costs ~40 s of the suite): Zenoh over
-    mutual TLS with access control, and every MAVLink link signed (``--signing-key``)."""
+    mutual TLS with access control, and every MAVLink link signed (the key from ``--signing-key-file``, handed
+    to the stand-in and the bridge in their environments, never on a command line)."""
     scenario = tmp_path / "paper-4.2a-secure.toml"
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(KEY_HEX + "\n")
+    key_file.chmod(0o600)
     scenario.write_text(resolve_scenario_path("paper-4.2a").read_text() + "\n[security]\nenabled = true\n")
     run = tmp_path / "run"
-    rc, stdout, stderr = run_up(str(scenario), "--json", "--out", str(run), "--no-status", "--signing-key", KEY_HEX,
-                                timeout=240)
+    rc, stdout, stderr = run_up(str(scenario), "--json", "--out", str(run), "--no-status",
+                                "--signing-key-file", str(key_file), timeout=240)
     proc = subprocess.CompletedProcess([], rc, stdout, stderr)
     s = json.loads(stdout) if stdout.strip() else {}
     pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", stderr)]
@@ -41,6 +45,7 @@ def test_secure_and_signed_up_paper_4_2a_passes_like_the_open_one(tmp_path: Path
     assert s["capture_time_s"] is not None and s["capture_time_s"] < 2.0
     assert min(s["final_distance_m"]) < 0.2
     assert len(pids) == 4 and not [p for p in pids if _alive(p)]
+    assert KEY_HEX not in stderr  # up logs every part's command line: the key is in none of them
     assert re.search(r"Zenoh router on tls/127\.0\.0\.1:\d+ \(secure profile", proc.stderr), proc.stderr[-2000:]
     # Each part ran as its own identity, from the profile up made in the run directory.
     for part, identity in (("record", "record"), ("sitl", "world"), ("daemon", "daemon"), ("bridge", "bridge")):

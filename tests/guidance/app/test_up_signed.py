@@ -52,5 +52,5 @@ def test_a_signing_key_with_vehicles_up_cannot_sign_is_refused_in_one_line(tmp_p
     rc, _, err = run_up(*args, timeout=60)
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert rc == 2 and len(lines) == 1, err
-    assert "--signing-key goes with --vehicles sitl" in lines[0] and "Traceback" not in err
+    assert "a signing key goes with --vehicles sitl" in lines[0] and "Traceback" not in err
     assert not (tmp_path / "r").exists() or not any((tmp_path / "r").glob("*.log"))  # nothing was started
