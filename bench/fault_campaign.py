@@ -397,6 +397,11 @@ def _local_run(name: str, plan: Plan, inject, extra: dict[str, list[str]] | None
             probe_proc.stop(10.0)
     fig = fault_figures(name, log_path, plan.sc, start, end)
     fig.extra.update(more)
+    from sitl.closest import closest_from_log
+
+    # The stand-in's own positions over the whole flight: the truth, where the logged tracks are
+    # telemetry (late by up to the link's jitter, differently per vehicle).
+    fig.extra["true_closest"] = closest_from_log(plan.out / "sitl.log")
     return fig
 
 
@@ -463,6 +468,31 @@ def fault_link(plan: Plan, loss: float = 0.2, jitter_ms: float = 200.0) -> Fault
         return holder["start"], time.time() - 10.0, {}
     args = ["--loss-up", str(loss), "--loss-down", str(loss), "--jitter-ms", str(jitter_ms), "--fault-seed", "7"]
     return _local_run(f"stand-in link: {loss:.0%} loss, {jitter_ms:g} ms jitter", plan, inject, extra={"sitl": args})
+
+
+LINK_LAG_S = 0.6  # s: the vehicle's lag 0.15 + twice the link's 0.2 s jitter + a 0.05 s tick
+
+
+def with_lag_cap(sc: Scenario, lag_s: float = LINK_LAG_S, accel_mps2: float | None = None) -> Scenario:
+    """``sc`` (a copy in its own file) with the lag-aware cap on: ``[law] lag_s``, ``accel_mps2`` (default the
+    scenario's ``[kinematics] accel_max_mps2``), written into the file and loaded again."""
+    from guidance.contracts.scenario import load_scenario
+
+    accel = sc.kinematics.accel_max_mps2 if accel_mps2 is None else accel_mps2
+    path = Path(sc.path)
+    text = path.read_text()
+    if "\n[law]\n" not in text or "lag_s" in text:
+        raise ValueError(f"{path}: expected a [law] table without lag_s")
+    path.write_text(text.replace("\n[law]\n", f"\n[law]\nlag_s = {lag_s!r}\naccel_mps2 = {accel!r}\n", 1))
+    return load_scenario(str(path), count=sc.count)
+
+
+def fault_link_lag(plan: Plan) -> FaultFigures:
+    """The link fault with the lag-aware cap set for the link's delay (docs/faults.md)."""
+    plan = Plan(with_lag_cap(plan.sc), plan.out, plan.at_s, plan.bringup_s)
+    fig = fault_link(plan)
+    fig.fault += f", lag-aware cap T = {LINK_LAG_S:g} s"
+    return fig
 
 
 def fault_record_kill(plan: Plan, flush_s: float = 1.0) -> FaultFigures:
@@ -578,6 +608,7 @@ FAULTS = {
     "router-up": fault_router_up,
     "router-standalone": fault_router_standalone,
     "link": fault_link,
+    "link-lag": fault_link_lag,
     "record-kill": fault_record_kill,
     "disk-full": fault_disk_full,
     "clock-jump": fault_clock_jump,
@@ -587,13 +618,17 @@ FAULTS = {
 
 def table(rows: list[dict]) -> str:
     """The campaign's markdown table (README)."""
-    out = ["| fault | vehicles lost | min separation during the fault | time to recover | samples lost in the log |",
+    out = ["| fault | vehicles lost | min separation during the fault (logged tracks; the stand-in's truth) "
+           "| time to recover | samples lost in the log |",
            "|---|---:|---:|---:|---|"]
     for r in rows:
         if "error" in r:
             out.append(f"| {r['fault']} | - | - | - | not run: {r['error']} |")
             continue
         sep = "-" if r["min_separation_m"] is None else f"{r['min_separation_m']:.2f} m"
+        truth = (r.get("extra") or {}).get("true_closest")
+        if truth:
+            sep += f" (true, whole flight: {truth['distance_m']:.2f} m)"
         rec = "not recovered" if r["recover_s"] is None else f"{r['recover_s']:.1f} s"
         lost = "; ".join(f"{k} {v['lost']} of {v['expected']} (gap {v['max_gap_s']:.2f} s)"
                          for k, v in r["samples_lost"].items())

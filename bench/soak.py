@@ -37,6 +37,7 @@ from bench.proc import cpu_seconds
 from guidance.app.up import LocalStack
 from guidance.contracts import wire
 from guidance.contracts.scenario import Scenario, load_scenario
+from guidance.runtime.signals import stop_on_signals
 
 __all__ = ["scenario_copy", "rss_bytes", "machine", "commit", "ProcessSampler", "MetricsWatch", "log_completeness"]
 
@@ -230,7 +231,9 @@ _COUNTERS = {"guidance": ("ticks", "overruns", "missed_ticks", "dropped", "super
              "bridge": ("ticks", "overruns", "drops", "setpoints_sent", "setpoints_received", "phases")}
 
 
-def run(args: argparse.Namespace) -> dict:
+def run(args: argparse.Namespace, stop: threading.Event | None = None) -> dict:
+    """The soak; ``stop`` (set by SIGINT/SIGTERM in :func:`main`) ends it early, in order, with its figures."""
+    stop = stop or threading.Event()
     out = Path(args.out)
     sc = scenario_copy(args.scenario, out, duration_s=args.minutes * 60.0, count=args.count)
     stack = LocalStack(sc, out / "run")
@@ -250,6 +253,8 @@ def run(args: argparse.Namespace) -> dict:
         v = stack.view
         deadline = time.monotonic() + args.bringup_timeout
         while not v.world_running:
+            if stop.is_set():
+                raise RuntimeError("stopped by a signal during bring-up")
             if time.monotonic() > deadline:
                 raise RuntimeError(f"not all flying after {args.bringup_timeout} s: {v.phases}")
             if stack.crashed():
@@ -268,6 +273,9 @@ def run(args: argparse.Namespace) -> dict:
                 break
             if time.monotonic() > end_by:
                 failure = "the scenario clock did not finish in time"
+                break
+            if stop.is_set():
+                failure = f"stopped by a signal at t = {v.world_st:.0f} s"
                 break
             if time.monotonic() - last > 60.0:
                 last = time.monotonic()
@@ -343,7 +351,8 @@ def main() -> None:
     p.add_argument("--out", default=f"/tmp/soak/soak-{time.strftime('%Y%m%d-%H%M%S')}")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    res = run(args)
+    with stop_on_signals(log) as stop:  # a Ctrl-C or a kill still stops the stack in order and reports
+        res = run(args, stop)
     print(summary_text(res))
     print(f"result: {Path(args.out) / 'soak.json'}")
 

@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 
 from sitl.autopilot import Mode
+from sitl.closest import ClosestApproach
 from sitl.config import SitlConfig
 from sitl.faults import Faults
 from sitl.fleet import Fleet
@@ -59,6 +60,7 @@ class Simulator:
         self.protocol = MavlinkProtocol(v, self.fleet, self.transport, self.telemetry, params, self.faults.reboot,
                                         self.stats, cfg.tick_hz)
         self.transport.receiver = self.protocol
+        self.closest = ClosestApproach(cfg.uav_ids)  # the truth a collision is judged on (sitl/closest.py)
         self._stop = False
         self._wall0 = 0.0
 
@@ -152,6 +154,7 @@ class Simulator:
         self.faults.update(now)
         self.warmup.update(now)
         events = self.fleet.step(now, dt)
+        self.closest.update(self.fleet.pos, self.fleet.in_air(), now)
         self.telemetry.on_fleet_events(events, now)
         self.telemetry.send_due(now)
         self.transport.flush()
@@ -173,13 +176,14 @@ class Simulator:
         return lines
 
     def summary(self) -> str:
-        """One line: sim time, RTF, armed / in-air / external counts, packets, setpoints, late ticks."""
+        """One line: sim time, RTF, armed / in-air / external counts, packets, setpoints, late ticks, and the
+        closest approach of two airborne vehicles so far (their true positions)."""
         f = self.fleet
         ext = int(np.count_nonzero(f.mode == Mode.EXTERNAL))
         return (f"t={self.sim_now:7.1f}s rtf={self.rtf():.3f} armed {int(f.armed.sum())}/{self.n} "
                 f"in-air {int(f.in_air().sum())} ext {ext} rx {self.stats['rx']} tx {self.stats['tx']} "
                 f"setpoints {self.stats['setpoints']} rejected {self.stats['rejected_setpoints']} "
-                f"late-ticks {self.stats['late_ticks']} malformed {self.stats['malformed']}"
+                f"late-ticks {self.stats['late_ticks']} malformed {self.stats['malformed']} {self.closest.text()}"
                 + (self._signing_summary() if self.cfg.signing_key else ""))
 
     def _signing_summary(self) -> str:

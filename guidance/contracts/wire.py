@@ -238,8 +238,9 @@ class TickInputs(_Payload, kw_only=True):
                ``[1, 10000]``).
     state_t, state_n: the stamps of the states used, run-length coded in that same order:
                the next ``state_n[k]`` UAVs used samples stamped ``state_t[k]``.
-    extrapolated, extrapolated_age_s: the UAVs whose state was dead-reckoned, and the
-               age used: position = x + vx * age (stale_s < age <= 2 stale_s).
+    extrapolated, extrapolated_age_s: the UAVs whose state was dead-reckoned to the tick, and
+               the age used: position = x + vx * age (every UAV with a state received before
+               the tick; a dropped UAV kept as a neighbour with age 2 stale_s).
     target_t:  the stamp of the target sample used; None when the tick held (``reason``).
     obstacles, obstacle_t, obstacle_age_s: the obstacles in the law's row order, the stamp
                of each sample used, and the dead-reckoning age used (0: as received).

@@ -30,9 +30,11 @@ __all__ = [
     "resume_hold_reason",
 ]
 
-FRESH = 0  # used as received
-DEAD_RECKONED = 1  # used at q + v age
+FRESH = 0  # dead-reckoned by its (short) age, q + v age
+DEAD_RECKONED = 1  # stale: dead-reckoned q + v age, and counted and logged as stale
 DROPPED = 2  # left out of the computation
+
+AGE_QUANTUM_S = 1e-4  # s: dead-reckoning ages are rounded to this (short numbers in TickInputs; 0.2 mm at 2 m/s)
 
 
 def _state_masks(age_s: np.ndarray, stale_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -84,18 +86,26 @@ def dead_reckon(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, moved: np.n
     return q
 
 
+def reckoning_age(age_s: np.ndarray) -> np.ndarray:
+    """(N,) the dead-reckoning age of each row (s): its age, at least 0, rounded to AGE_QUANTUM_S."""
+    age = np.asarray(age_s, dtype=np.float64)
+    return np.round(np.maximum(age, 0.0) / AGE_QUANTUM_S) * AGE_QUANTUM_S
+
+
 @dataclass(frozen=True)
 class StateSelection:
     """The rule applied to N UAV states.
 
     fresh, dead_reckoned, usable: (N,) bool; usable = fresh | dead_reckoned (the rows the law gets).
-    positions: (N, 2) m, dead-reckoned where dead_reckoned (as received elsewhere).
+    positions: (N, 2) m, every usable row dead-reckoned to the tick by its age (as received elsewhere).
+    dr_age_s: (N,) the dead-reckoning age used for each usable row (s; :func:`reckoning_age`), 0 elsewhere.
     """
 
     fresh: np.ndarray
     dead_reckoned: np.ndarray
     usable: np.ndarray
     positions: np.ndarray
+    dr_age_s: np.ndarray
 
     @property
     def status(self) -> np.ndarray:
@@ -106,8 +116,14 @@ class StateSelection:
 def select_states(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, stale_s: float) -> StateSelection:
     """Judge N states (pos (N, 2) m, vel (N, 2) m/s, age_s (N,) s) against ``stale_s`` (s)."""
     fresh, extrap = _state_masks(age_s, stale_s)
+    usable = fresh | extrap
+    # Every usable state is carried to the tick, not only stale ones: a state received 0.2 s
+    # late (link jitter, a queue) is 0.4 m behind at 2 m/s, and the law would steer
+    # neighbours by where they were (measured at 20 % loss and 200 ms jitter: 0.02 m close
+    # approaches with every state "fresh"; docs/faults.md).
+    dr_age = np.where(usable, reckoning_age(age_s), 0.0)
     # masks, not codes: at 10,000 UAVs every extra pass over the swarm shows in the tick
-    return StateSelection(fresh, extrap, fresh | extrap, dead_reckon(pos, vel, age_s, extrap))
+    return StateSelection(fresh, extrap, usable, dead_reckon(pos, vel, dr_age, usable), dr_age)
 
 
 @dataclass(frozen=True)
@@ -203,7 +219,7 @@ def resume_hold_reason(since_gap_s: float | None, settle_s: float) -> str:
 GHOST_S = 10.0  # s: how long a dropped UAV stays a neighbour at its last estimated position
 
 
-def neighbour_ghosts(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, usable: np.ndarray, positions: np.ndarray,
+def neighbour_ghosts(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, sel: StateSelection,
                      stale_s: float, ghost_s: float = GHOST_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Dropped UAVs kept as stationary neighbours: (ghost (N,) bool, positions (N, 2) m, dead-reckoning age (N,) s).
 
@@ -212,12 +228,13 @@ def neighbour_ghosts(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, usable
     puts it: a vehicle whose telemetry stopped is still in the air, and its own failsafe
     (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT: 0.5 s as the bridge sets them, else 1 s and 3 s) stops it about there. Dropping it
     let its neighbours fly into it (measured at 20 % loss: 0.10 m; docs/faults.md).
-    ``positions`` are :func:`select_states`'s; the age column is the dead-reckoning age each
-    row of the law uses (age where dead-reckoned, 2 stale_s for a ghost, 0 where fresh).
+    ``sel`` is :func:`select_states`'s; the age column is the dead-reckoning age each row of
+    the law uses (``sel.dr_age_s`` where usable, 2 stale_s for a ghost).
     """
     age = np.asarray(age_s, dtype=np.float64)
+    usable, positions = sel.usable, sel.positions
     ghost = ~usable & np.isfinite(age) & (age <= ghost_s)
-    dr_age = np.where(usable, np.where(age > stale_s, age, 0.0), 2.0 * stale_s)
+    dr_age = np.where(usable, sel.dr_age_s, 2.0 * stale_s)
     if ghost.any():
         positions = positions.copy()
         positions[ghost] = dead_reckon(pos[ghost], vel[ghost], dr_age[ghost], np.ones(int(ghost.sum()), dtype=bool))

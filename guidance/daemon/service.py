@@ -320,14 +320,14 @@ class GuidanceDaemon:
         self.inputs.drain()
         st = self.inputs.states
 
-        # --- UAV states: fresh as received; stale dead-reckoned q + v*age; then dropped
+        # --- UAV states: dead-reckoned q + v*age to the tick; stale ones counted; then dropped
         age = now - st.rx
         sel = freshness.select_states(st.pos, st.vel, age, self.stale_s)
         fresh, extrap, usable, q = sel.fresh, sel.dead_reckoned, sel.usable, sel.positions
         self._transitions.states(st.ids, age, extrap, usable)
 
         # A dropped UAV stays a neighbour, not guided, where it probably is (freshness.neighbour_ghosts).
-        ghost, q, dr_age = freshness.neighbour_ghosts(st.pos, st.vel, age, usable, q, self.stale_s)
+        ghost, q, dr_age = freshness.neighbour_ghosts(st.pos, st.vel, age, sel, self.stale_s)
         in_law = usable | ghost
         law_ids = st.ids[in_law]
         q_law = q[in_law]
@@ -387,7 +387,7 @@ class GuidanceDaemon:
                           input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
                           positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
                           extrapolated_ids=st.ids[extrap], state_age_s=own_age,
-                          law_t=st.t[in_law], law_extrapolated=(extrap | ghost)[in_law], law_age_s=dr_age[in_law],
+                          law_t=st.t[in_law], law_extrapolated=(dr_age > 0.0)[in_law], law_age_s=dr_age[in_law],
                           target_t=None if target_row is None else tgt.payload.t,
                           obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr,
                           slot=slot_own, slot_previous=previous, slot_resolve=resolve)

@@ -275,7 +275,7 @@ def _inputs_at(when: float, c: _Collected, g: Guidance) -> _Inputs:
     uids, rx, st = _latest(c.states, c.order, when, 4)
     sel = freshness.select_states(st[:, 0:2], st[:, 2:4], when - rx, g.stale_s)
     # dropped UAVs stay stationary neighbours for a while, as in the daemon
-    ghost, q, _ = freshness.neighbour_ghosts(st[:, 0:2], st[:, 2:4], when - rx, sel.usable, sel.positions, g.stale_s)
+    ghost, q, _ = freshness.neighbour_ghosts(st[:, 0:2], st[:, 2:4], when - rx, sel, g.stale_s)
     usable = sel.usable | ghost
     ids = np.asarray(uids, dtype=np.int64)[usable].tolist()
     tg = c.target.at(when)

@@ -23,6 +23,7 @@ from guidance import law, modes
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import load_scenario
+from guidance.daemon import freshness
 from guidance.daemon.service import GuidanceDaemon
 from guidance.daemon.shards import ClaimConflict, format_uav_spec, parse_uav_spec
 from guidance.runtime.zenoh_session import build_config
@@ -177,7 +178,10 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
         expect_within(lambda: received(d) == 43, what="all inputs")
         clock.t += 0.03
         r = d.tick_once()
-        expected = law.evaluate(pos, np.array([-1.0, 0.2]), np.array([0.0, 1.0]), obstacles, sc.law_params)
+        # Every state is carried to the tick by its age (0.03 s here), recorded per row for check.
+        assert r.law_ids.tolist() == ids and np.allclose(r.law_age_s, 0.03, atol=1e-4) and r.law_extrapolated.all()
+        q = freshness.dead_reckon(pos, vel, r.law_age_s, np.ones(len(ids), dtype=bool))
+        expected = law.evaluate(q, np.array([-1.0, 0.2]), np.array([0.0, 1.0]), obstacles, sc.law_params)
         # Non-vacuous: both branches occur and an obstacle is within its band for someone.
         assert set(expected.branch.tolist()) == {0, 1} and expected.obstacle_active.any()
         got = out.wait_tick(r.t, ids)
@@ -237,18 +241,19 @@ def test_stale_uav_is_extrapolated_then_dropped_loudly(sessions, caplog):
         expect_within(lambda: received(d) == 4, what="inputs at t=1000")
         tgt = (np.array([5.0, 5.0]), np.zeros(2))
 
-        clock.t = 1000.4  # all fresh: used as received
+        clock.t = 1000.4  # all fresh: carried to the tick by their age, 0.4 s
         r = d.tick_once()
-        np.testing.assert_array_equal(r.positions, pos)
+        np.testing.assert_allclose(r.positions, pos + vel * 0.4, rtol=0, atol=1e-12)
+        assert r.extrapolated_ids.tolist() == []  # none stale
         # ...then only UAVs 2 and 3 keep reporting.
         clock.t = 1000.6
         world.states([2, 3], pos[1:], vel[1:])
         expect_within(lambda: received(d) == 6, what="fresh states of 2 and 3")
-        clock.t = 1000.8  # UAV 1 is 0.8 s old: dead-reckoned q + v * age
+        clock.t = 1000.8  # UAV 1 is 0.8 s old (stale): dead-reckoned q + v * age, and logged
         with caplog.at_level(logging.WARNING, logger="guidance.daemon"):
             r = d.tick_once()
-        moved = pos.copy()
-        moved[0] += vel[0] * 0.8
+        moved = pos + vel * 0.2  # 2 and 3: 0.2 s old (at rest here)
+        moved[0] = pos[0] + vel[0] * 0.8
         np.testing.assert_allclose(r.positions, moved, rtol=0, atol=1e-12)
         assert r.extrapolated_ids.tolist() == [1]
         np.testing.assert_array_equal(r.setpoints, law.evaluate(r.positions, *tgt, np.zeros((0, 5)), sc.law_params).setpoints)
@@ -504,13 +509,16 @@ def test_tick_inputs_name_the_samples_each_tick_used(sessions):
         assert rec.id_runs == [1, 2, 10, 5]  # slot order: 1, 2 (first heard), then the batch
         assert rec.ids() == r.law_ids.tolist() == [1, 2, 10, 11, 12, 13, 14]
         assert rec.state_t == [4000.1, 4010.2, 5010.0] and rec.state_n == [1, 1, 5]  # one run for the batch
-        assert rec.extrapolated == [1] and rec.extrapolated_age_s == [1000.8 - 1000.0]
+        # every state carried to the tick by its age: UAV 1's 0.8 s (stale), the others' 0.2 s
+        assert rec.extrapolated == [1, 2, 10, 11, 12, 13, 14]
+        assert rec.extrapolated_age_s == pytest.approx([0.8] + [0.2] * 6, abs=1e-9)
         assert rec.target_t == 4011.0
         assert rec.obstacles == ["a", "b"] and rec.obstacle_t == [4002.0, 4012.5]
         assert rec.obstacle_age_s == [1000.8 - 1000.0, 0.0]
         # The record and the samples it names give the law's inputs exactly.
-        q = np.array([[0.0 + 1.0 * rec.extrapolated_age_s[0], 0.0 + 0.5 * rec.extrapolated_age_s[0]], [2.0, 0.0]]
-                     + [[0.3 * i, 1.0] for i in range(10, 15)])
+        a1, a2 = rec.extrapolated_age_s[0:2]
+        q = np.array([[0.0 + 1.0 * a1, 0.0 + 0.5 * a1], [2.0 + 1.0 * a2, 0.0 + 0.5 * a2]]
+                     + [[0.3 * i, 1.0] for i in range(10, 15)])  # the batch is at rest
         np.testing.assert_array_equal(r.positions, q)
         a = rec.obstacle_age_s[0]
         np.testing.assert_array_equal(r.obstacles, [[0.5 - 1.0 * a, 0.5, -1.0, 0.0, 0.2], [0.5, -2, -1.0, 0.0, 0.2]])

@@ -34,7 +34,10 @@ from tests.support.wait import expect_within, wait_until
 IDS = list(range(1, 13))
 RNG = np.random.default_rng(11)
 POS = RNG.uniform(-1.0, 1.0, size=(len(IDS), 2))
-VEL = RNG.uniform(-0.3, 0.3, size=(len(IDS), 2))
+RNG.uniform(-0.3, 0.3, size=(len(IDS), 2))  # (velocities drawn once, so the rest of the stream stays as it was)
+# At rest: the daemon carries every state to the tick by its age (freshness.select_states), and these
+# tests compare the setpoints with the law on the very positions sent.
+VEL = np.zeros((len(IDS), 2))
 TARGET = {"x": 2.0, "y": -0.5, "vx": 0.4, "vy": 0.1}
 OBSTACLE = {"name": "rock", "x": 0.3, "y": 0.2, "vx": -0.5, "vy": 0.0, "radius": 0.25}
 

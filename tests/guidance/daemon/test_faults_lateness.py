@@ -67,10 +67,10 @@ def test_a_dropped_uav_stays_a_stationary_neighbour_for_ghost_s() -> None:
     pos, vel = np.array([[0.0, 0.0], [5.0, 0.0], [9.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]])
     age = np.array([0.1, 3.0, GHOST_S + 1.0])  # fresh; dropped 3 s ago; dropped too long ago
     sel = select_states(pos, vel, age, 0.5)
-    ghost, q, dr_age = neighbour_ghosts(pos, vel, age, sel.usable, sel.positions, 0.5)
+    ghost, q, dr_age = neighbour_ghosts(pos, vel, age, sel, 0.5)
     assert ghost.tolist() == [False, True, False]
     np.testing.assert_allclose(q[1], [5.0, 2.0])  # frozen at its state dead-reckoned to 2 stale_s
-    assert dr_age.tolist() == [0.0, 1.0, 1.0] and q[0].tolist() == [0.0, 0.0]
+    assert dr_age.tolist() == [0.1, 1.0, 1.0] and q[0].tolist() == [0.1, 0.0]  # the fresh one: carried by its age
 
 
 def test_resume_hold_reason() -> None:

@@ -57,9 +57,10 @@ def test_dead_reckoning_is_the_scalar_arithmetic_bit_for_bit() -> None:
     for k in range(200):
         x, y = pos[k].tolist()
         vx, vy = vel[k].tolist()
-        a = float(age[k])
-        expected = (x + vx * a, y + vy * a) if STALE < a <= 2 * STALE else (x, y)
+        a = round(float(age[k]) / 1e-4) * 1e-4 if np.isfinite(age[k]) else 0.0  # freshness.AGE_QUANTUM_S
+        expected = (x + vx * a, y + vy * a) if float(age[k]) <= 2 * STALE else (x, y)  # every usable row
         assert tuple(sel.positions[k].tolist()) == expected, k
+        assert sel.dr_age_s[k] == (a if float(age[k]) <= 2 * STALE else 0.0), k
     assert sel.usable.tolist() == (age <= 2 * STALE).tolist()
     assert sel.dead_reckoned.tolist() == ((age > STALE) & (age <= 2 * STALE)).tolist()
     assert np.isfinite(sel.positions).all()  # the dropped inf-aged row is not moved by inf * v
