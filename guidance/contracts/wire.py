@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 import operator
-from typing import Annotated, Literal, NamedTuple, TypeVar
+from collections.abc import Callable
+from typing import Annotated, Literal, NamedTuple, TypeVar, get_args
 
 import msgspec
 import numpy as np
@@ -36,6 +37,8 @@ __all__ = [
     "StateColumns",
     "decode_state_batch",
     "encode_setpoint_batch",
+    "encode_setpoints",
+    "decode_states",
     "MAX_POSITION_M",
     "MAX_SPEED_MPS",
     "HOLD",
@@ -69,7 +72,43 @@ class WireError(ValueError):
         self.detail = detail
 
 
+def _getter(names: tuple[str, ...]) -> Callable[[object], tuple]:
+    """A C-level getter of ``names`` that always returns a tuple (attrgetter returns a bare value for one name)."""
+    if len(names) == 1:
+        one = operator.attrgetter(names[0])
+        return lambda obj: (one(obj),)
+    return operator.attrgetter(*names)
+
+
+_fast_bounds: dict[tuple[type, tuple[str, ...], tuple[str, ...]], tuple] = {}
+
+
+def _float_fields(cls: type) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Names of the fields declared ``float``, and of those declared ``float | None``."""
+    fields = msgspec.structs.fields(cls)
+    return (tuple(f.name for f in fields if f.type is float),
+            tuple(f.name for f in fields if f.type is not float and float in get_args(f.type)))
+
+
 def _bounded(obj: msgspec.Struct, positions: tuple[str, ...], speeds: tuple[str, ...]) -> None:
+    # Fast path, the usual valid payload: C-level map/max over attrgetter tuples. It runs on every
+    # decode and construction (at N = 100, 100 states and 100 setpoints a tick in the daemon, 100
+    # setpoints in the bridge). A bad value falls through to the walk below, which names the field.
+    key = (type(obj), positions, speeds)
+    fast = _fast_bounds.get(key)
+    if fast is None:
+        required, optional = _float_fields(type(obj))
+        fast = _fast_bounds[key] = (_getter(required), optional, _getter(positions) if positions else None,
+                                    _getter(speeds) if speeds else None)
+    floats, optional, pos, spd = fast
+    isfinite = math.isfinite
+    ok = all(map(isfinite, floats(obj)))
+    for name in optional:
+        v = getattr(obj, name)
+        ok = ok and (v is None or isfinite(v))
+    if (ok and (pos is None or max(map(abs, pos(obj))) <= MAX_POSITION_M)
+            and (spd is None or max(map(abs, spd(obj))) <= MAX_SPEED_MPS)):
+        return
     for name in obj.__struct_fields__:
         value = getattr(obj, name)
         if isinstance(value, float) and not math.isfinite(value):
@@ -434,6 +473,15 @@ def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndar
 
     Checked as SetpointBatch checks them (same ValueError): lengths, finite values, speeds.
     """
+    vx, vy, input_age_s = _setpoint_columns(t, ids, vx, vy, branch, input_age_s)
+    return _encoder.encode(_SetpointBatchLists(
+        v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).tolist(), vx=vx.tolist(), vy=vy.tolist(),
+        branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist()))
+
+
+def _setpoint_columns(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
+                      input_age_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """vx, vy, input_age_s as float64 columns, checked as SetpointBatch checks them (same ValueError)."""
     if not math.isfinite(t):
         raise ValueError(f"non_finite: `t` is {t}")
     n = len(ids)
@@ -453,9 +501,90 @@ def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndar
             raise ValueError(f"magnitude: column `{name}` beyond {limit:g}")
     if len(branch) != n:
         raise ValueError("schema: column `branch` length differs from `ids`")
-    return _encoder.encode(_SetpointBatchLists(
-        v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).tolist(), vx=vx.tolist(), vy=vy.tolist(),
-        branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist()))
+    return vx, vy, input_age_s
+
+
+# ----------------------------------------------------------------------------- per-UAV fast paths
+# At N = 100 the daemon builds 100 Setpoints and decodes 100 UavStates a tick: checked one by one
+# in __post_init__ that was half its tick. These do the same checks once, in numpy, for the tick.
+class _SetpointFields(msgspec.Struct, kw_only=True):
+    """Setpoint's fields in its order, without its Python checks: encodes to the same bytes."""
+
+    v: int = 1
+    t: float
+    id: int
+    vx: float
+    vy: float
+    branch: str
+    input_age_s: float = 0.0
+    reason: str = ""
+
+
+def encode_setpoints(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
+                     input_age_s: np.ndarray, reason: str = "") -> list[bytes]:
+    """The bytes of ``encode(Setpoint(t=t, id=ids[k], vx=vx[k], vy=vy[k], branch=BRANCH_NAMES[branch[k]],
+    input_age_s=input_age_s[k], reason=reason if branch[k] == HOLD else ""))`` for every k.
+
+    Checked once for all rows, as :func:`encode_setpoint_batch` checks them (ValueError naming the column).
+    """
+    vx, vy, input_age_s = _setpoint_columns(t, ids, vx, vy, branch, input_age_s)
+    enc, row, names, v, t = _encoder.encode, _SetpointFields, BRANCH_NAMES, Setpoint.VERSION, float(t)
+    return [enc(row(v=v, t=t, id=i, vx=a, vy=b, branch=names[c], input_age_s=g, reason=reason if c == HOLD else ""))
+            for i, a, b, c, g in zip(np.asarray(ids).tolist(), vx.tolist(), vy.tolist(), np.asarray(branch).tolist(),
+                                     input_age_s.tolist())]
+
+
+class _UavStateFields(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """UavState's fields and types without its Python checks (done in numpy by decode_states)."""
+
+    v: int = 1
+    t: float
+    id: Id
+    x: float
+    y: float
+    z: float = 0.0
+    vx: float
+    vy: float
+    vz: float = 0.0
+    mode: str = ""
+    armed: bool = False
+    rx_t: float | None = None
+
+
+def decode_states(raws: list[bytes]) -> list[UavState | _UavStateFields | WireError]:
+    """``decode(raw, UavState)`` of each payload, or the WireError it raises; the checks in numpy.
+
+    A valid payload comes back as a struct with UavState's fields (not a UavState: no
+    ``__post_init__`` ran on it); a payload that fails a check is decoded again by ``decode``, so its
+    WireError has exactly the reason and detail the one-by-one path gives.
+    """
+    dec = _decoders.get(_UavStateFields)
+    if dec is None:
+        dec = _decoders[_UavStateFields] = msgspec.json.Decoder(_UavStateFields)
+    out: list = []
+    rows: list[tuple[float, ...]] = []
+    at: list[int] = []
+    for raw in raws:
+        try:
+            s = dec.decode(raw)
+        except (msgspec.MsgspecError, RecursionError):
+            out.append(None)  # decided below, by decode
+            continue
+        at.append(len(out))
+        out.append(s)
+        rows.append((s.t, s.x, s.y, s.z, s.vx, s.vy, s.vz, 0.0 if s.rx_t is None else s.rx_t, s.v))
+    good = np.zeros(len(out), dtype=bool)
+    if rows:
+        a = np.array(rows, dtype=np.float64)
+        ok = (np.isfinite(a[:, 0:8]).all(axis=1) & (np.abs(a[:, 1:4]).max(axis=1) <= MAX_POSITION_M)
+              & (np.abs(a[:, 4:7]).max(axis=1) <= MAX_SPEED_MPS) & (a[:, 8] == UavState.VERSION))
+        good[np.asarray(at, dtype=np.int64)] = ok
+    for k in np.flatnonzero(~good).tolist():
+        try:
+            out[k] = decode(raws[k], UavState)
+        except WireError as exc:
+            out[k] = exc
+    return out
 
 def _raise(reason: str, detail: str):  # noqa: ANN202 - never returns
     raise WireError(reason, detail)

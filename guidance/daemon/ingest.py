@@ -206,17 +206,17 @@ class Inputs:
         rxs: list[float] = []
         ts: list[float] = []
         last_chunk = self.keys.last_chunk
-        decode, UavState, WireError = wire.decode, wire.UavState, wire.WireError
+        WireError = wire.WireError
+        state_keys: list[str] = []
+        state_raws: list[bytes] = []
+        state_rxs: list[float] = []
         for (kind, key), (raw, rx) in pending.items():
             try:
-                if kind == KIND_STATE:
-                    s = decode(raw, UavState)
-                    if last_chunk(key) != str(s.id):
-                        raise WireError("key_mismatch", f"payload id {s.id} on key {key}")
-                    ids.append(s.id)
-                    rows.append((s.x, s.y, s.vx, s.vy))
-                    rxs.append(rx)
-                    ts.append(s.t)
+                if kind == KIND_STATE:  # decoded below, all at once (wire.decode_states: the checks in numpy)
+                    state_keys.append(key)
+                    state_raws.append(raw)
+                    state_rxs.append(rx)
+                    continue
                 elif kind == KIND_BATCH:
                     self._take_batch(key, raw, rx)
                 elif kind == KIND_TARGET:
@@ -226,6 +226,18 @@ class Inputs:
             except WireError as exc:
                 self._drop(key, exc.reason, exc.detail)
                 continue
+            valid += 1
+        for key, s, rx in zip(state_keys, wire.decode_states(state_raws), state_rxs):
+            if isinstance(s, WireError):
+                self._drop(key, s.reason, s.detail)
+                continue
+            if last_chunk(key) != str(s.id):
+                self._drop(key, "key_mismatch", f"payload id {s.id} on key {key}")
+                continue
+            ids.append(s.id)
+            rows.append((s.x, s.y, s.vx, s.vy))
+            rxs.append(rx)
+            ts.append(s.t)
             valid += 1
         if ids:
             cols = np.asarray(rows, dtype=np.float64)

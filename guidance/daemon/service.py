@@ -393,11 +393,11 @@ class GuidanceDaemon:
     def publish_result(self, r: TickResult) -> None:
         """Put the tick's setpoints on the per-UAV keys and/or the shard's batch key."""
         if self.publish in ("keys", "both"):
-            encode, Setpoint = wire.encode, wire.Setpoint
+            # the bytes of wire.encode(Setpoint(...)) per UAV, with the checks done once in numpy
+            payloads = wire.encode_setpoints(r.t, r.ids, r.setpoints[:, 0], r.setpoints[:, 1], r.branch, r.input_age_s,
+                                             r.reason)
             pubs, budget = self._publishers, _NEW_PUBLISHERS_PER_TICK
-            for uav, (vx, vy), b, a in zip(r.ids.tolist(), r.setpoints.tolist(), r.branch.tolist(), r.input_age_s.tolist()):
-                sp = encode(Setpoint(t=r.t, id=uav, vx=vx, vy=vy, branch=wire.BRANCH_NAMES[b], input_age_s=a,
-                                     reason=r.reason if b == HOLD else ""))
+            for uav, sp in zip(r.ids.tolist(), payloads):
                 p = pubs.get(uav)
                 if p is None and budget > 0:
                     budget -= 1

@@ -1,0 +1,59 @@
+"""The per-UAV fast paths of guidance.contracts.wire give the bytes and errors of the one-by-one path."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from guidance.contracts import wire
+
+
+def test_encode_setpoints_is_the_bytes_of_each_setpoint():
+    ids = np.array([1, 2, 3, 40])
+    vx = np.array([0.1, -2.5, 0.0, 1 / 3])
+    vy = np.array([1 / 3, 2e-7, 0.0, -999.9])
+    branch = np.array([0, 1, 2, 0], dtype=np.int8)
+    age = np.array([0.01, 0.2, 1e3, 0.0])
+    fast = wire.encode_setpoints(1.5, ids, vx, vy, branch, age, "target stale")
+    slow = [wire.encode(wire.Setpoint(t=1.5, id=i, vx=x, vy=y, branch=wire.BRANCH_NAMES[b], input_age_s=a,
+                                      reason="target stale" if b == wire.HOLD else ""))
+            for i, x, y, b, a in zip(ids.tolist(), vx.tolist(), vy.tolist(), branch.tolist(), age.tolist())]
+    assert fast == slow
+    assert wire.decode(fast[2], wire.Setpoint).reason == "target stale"
+
+
+@pytest.mark.parametrize("column, value, reason", [("vx", math.nan, "non_finite"), ("vy", 1e4, "magnitude"),
+                                                   ("input_age_s", math.inf, "non_finite")])
+def test_encode_setpoints_refuses_what_setpoint_refuses(column, value, reason):
+    cols = {"vx": np.zeros(2), "vy": np.zeros(2), "input_age_s": np.zeros(2)}
+    cols[column][1] = value
+    with pytest.raises(ValueError, match=f"^{reason}: column `{column}`"):
+        wire.encode_setpoints(1.0, np.array([1, 2]), cols["vx"], cols["vy"], np.zeros(2, dtype=np.int8),
+                              cols["input_age_s"])
+
+
+def test_decode_states_gives_what_decode_gives_row_by_row():
+    good = [wire.encode(wire.UavState(t=1.0, id=i, x=1.0 + i, y=2.0, vx=0.5, vy=-0.5, rx_t=None if i % 2 else 3.0))
+            for i in range(4)]
+    bad = [msgspec.json.encode(dict(v=1, t=1, id=5, x=1e8, y=0, vx=0, vy=0)),  # magnitude
+           msgspec.json.encode(dict(v=2, t=1, id=6, x=0, y=0, vx=0, vy=0)),  # version
+           b"not json",  # encoding
+           msgspec.json.encode(dict(v=1, t=1, id=-1, x=0, y=0, vx=0, vy=0)),  # schema
+           msgspec.json.encode(dict(v=1, t=1, id=7, x=0, y=0, vx=0, vy=2e3)),  # magnitude of a speed
+           b'{"v":1,"t":1,"id":8,"x":0,"y":0,"vx":0,"vy":0,"rx_t":1e400}']  # out of range
+    raws = good[:2] + bad + good[2:]
+    out = wire.decode_states(raws)
+    assert len(out) == len(raws)
+    for raw, got in zip(raws, out):
+        try:
+            want = wire.decode(raw, wire.UavState)
+        except wire.WireError as exc:
+            assert isinstance(got, wire.WireError)
+            assert (got.reason, got.detail) == (exc.reason, exc.detail)
+            continue
+        assert not isinstance(got, wire.WireError)
+        assert msgspec.structs.asdict(got) == msgspec.structs.asdict(want)
+    assert sum(isinstance(x, wire.WireError) for x in out) == len(bad)
