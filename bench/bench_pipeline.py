@@ -69,6 +69,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.proc import cpu_seconds
+from bench.provenance import load_average, provenance
 from guidance.runtime.processes import ChildProcess, cli_argv
 from sitl.cli import READY_PREFIX
 from sitl.config import sysid_for
@@ -502,17 +503,21 @@ def main() -> int:
                          "default 1")
     ap.add_argument("--quiet-streams", action="store_true",
                     help="bridges ask the stand-in to stop LOCAL_POSITION_NED and ATTITUDE (never read by the bridge)")
-    ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    ap.add_argument("--json", metavar="FILE", help="where to write the results as JSON, with the commit and the machine "
+                                                   "(default bench-pipeline-UTCSTAMP.json in the current directory)")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
     args = ap.parse_args()
+    about = provenance()  # before the run: the commit measured
     work = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     results = []
     try:
         for n in args.n:
             for publish in args.publish:
                 print(f"N={n}, setpoints as {publish}: starting router, stand-in, daemon, bridge (work dir {work})", flush=True)
+                load0 = load_average()
                 r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / f"{n}-{publish}", publish, args.bridges,
                               args.quiet_streams)
+                r["load_average"] = {"before": load0, "after": load_average()}
                 results.append(r)
                 print(json.dumps(r, indent=None, default=float), flush=True)
                 for f in (work / f"{n}-{publish}").glob("*.tlog"):
@@ -527,8 +532,9 @@ def main() -> int:
     print(table(results))
     print("goals (issue 5, not asserted): N=100 latency median <= 2 ms, p99 <= 10 ms; "
           "input age <= telemetry period + 2 ms")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2, default=float))
+    out = Path(args.json or f"bench-pipeline-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.json")
+    out.write_text(json.dumps({"bench": "bench_pipeline", **about, "results": results}, indent=2, default=float))
+    print(f"results: {out} (commit {about['commit']}{' + uncommitted changes' if about['dirty'] else ''})")
     return 0
 
 
