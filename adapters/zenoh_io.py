@@ -86,8 +86,10 @@ class ZenohIO:
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         rx = time.monotonic()
-        sp = self._decode(sample, wire.Setpoint)
-        if sp is None:
+        try:
+            sp = wire.decode_setpoint(sample.payload.to_bytes())  # = wire.decode(..., Setpoint), the valid case inline
+        except wire.WireError as exc:
+            self.drops[exc.reason] += 1
             return
         if str(sp.id) != self.keys.last_chunk(str(sample.key_expr)):
             self.drops["key_id"] += 1

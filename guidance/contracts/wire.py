@@ -39,6 +39,7 @@ __all__ = [
     "encode_setpoint_batch",
     "encode_setpoints",
     "decode_states",
+    "decode_setpoint",
     "MAX_POSITION_M",
     "MAX_SPEED_MPS",
     "HOLD",
@@ -532,6 +533,38 @@ def encode_setpoints(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, 
     return [enc(row(v=v, t=t, id=i, vx=a, vy=b, branch=names[c], input_age_s=g, reason=reason if c == HOLD else ""))
             for i, a, b, c, g in zip(np.asarray(ids).tolist(), vx.tolist(), vy.tolist(), np.asarray(branch).tolist(),
                                      input_age_s.tolist())]
+
+
+class _SetpointIn(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """Setpoint's fields and decode-time types (id range, branch names) without its Python checks."""
+
+    v: int = 1
+    t: float
+    id: Id
+    vx: float
+    vy: float
+    branch: Branch
+    input_age_s: float = 0.0
+    reason: str = ""
+
+
+_setpoint_in = msgspec.json.Decoder(_SetpointIn)
+
+
+def decode_setpoint(data: bytes | bytearray | memoryview) -> Setpoint | _SetpointIn:
+    """``decode(data, Setpoint)`` for the bridge's receive path, at about a third of its cost.
+
+    The valid case checks its five numbers inline; anything else (including a NaN, which fails
+    every comparison) is decoded again by ``decode``, which raises the WireError with its reason.
+    """
+    try:
+        s = _setpoint_in.decode(data)
+    except (msgspec.MsgspecError, RecursionError):
+        return decode(data, Setpoint)
+    m = MAX_SPEED_MPS
+    if s.v == Setpoint.VERSION and math.isfinite(s.t) and abs(s.vx) <= m and abs(s.vy) <= m and abs(s.input_age_s) <= m:
+        return s
+    return decode(data, Setpoint)
 
 
 class _UavStateFields(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):

@@ -57,3 +57,31 @@ def test_decode_states_gives_what_decode_gives_row_by_row():
         assert not isinstance(got, wire.WireError)
         assert msgspec.structs.asdict(got) == msgspec.structs.asdict(want)
     assert sum(isinstance(x, wire.WireError) for x in out) == len(bad)
+
+
+@pytest.mark.parametrize("payload", [
+    dict(v=1, t=2.0, id=3, vx=1.5, vy=-0.25, branch="repelling", input_age_s=0.05),
+    dict(v=1, t=2.0, id=3, vx=1.5, vy=-0.25, branch="hold", reason="target stale", extra="ignored"),
+    dict(v=1, t=2.0, id=3, vx=1e4, vy=0.0, branch="tracking"),  # magnitude
+    dict(v=1, t=2.0, id=3, vx=0.0, vy=0.0, branch="tracking", input_age_s=2e3),  # magnitude
+    dict(v=1, t=2.0, id=3, vx=None, vy=0.0, branch="tracking"),  # a NaN on the wire is null: schema
+    dict(v=1, t=2.0, id=3, vx=0.0, vy=0.0, branch="sideways"),  # schema
+    dict(v=3, t=2.0, id=3, vx=0.0, vy=0.0, branch="tracking"),  # version
+    dict(v=1, t=2.0, id=-3, vx=0.0, vy=0.0, branch="tracking"),  # schema
+])
+def test_decode_setpoint_is_decode(payload):
+    raw = msgspec.json.encode(payload)
+    try:
+        want = wire.decode(raw, wire.Setpoint)
+    except wire.WireError as exc:
+        with pytest.raises(wire.WireError) as got:
+            wire.decode_setpoint(raw)
+        assert (got.value.reason, got.value.detail) == (exc.reason, exc.detail)
+        return
+    assert msgspec.structs.asdict(wire.decode_setpoint(raw)) == msgspec.structs.asdict(want)
+
+
+def test_decode_setpoint_refuses_garbage():
+    with pytest.raises(wire.WireError) as got:
+        wire.decode_setpoint(b"\xff")
+    assert got.value.reason == "encoding"
