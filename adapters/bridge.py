@@ -74,18 +74,20 @@ class Bridge:
                 if stopping and all(v.done for v in self.vehicles):
                     break
                 timeout = max(0.0, next_tick - time.monotonic())
-                fresh = False
-                for key, _ in sel.select(timeout):
-                    if key.data is None:
-                        fresh = True
-                    else:
-                        key.data.link.pump()
-                if fresh:
+                io = self.io
+                ready = sel.select(timeout)
+                # Setpoints before telemetry: forward what is fresh first, and again between links (a
+                # pump parses and publishes a vehicle's telemetry, tens of us each, with many ready at once).
+                if io.fresh_pending() or any(key.data is None for key, _ in ready):  # (a late wake-up byte is drained)
                     self._forward_fresh()
+                for key, _ in ready:
+                    if key.data is not None:
+                        key.data.link.pump()
+                        if io.fresh_pending():
+                            self._forward_fresh()
                 now = time.monotonic()
                 if now < next_tick:
                     continue
-                io = self.io
                 for v in self.vehicles:
                     if io.fresh_pending():  # a long tick (many vehicles) must not hold fresh setpoints back
                         self._forward_fresh()
