@@ -48,6 +48,7 @@ def provenance() -> dict:
         except metadata.PackageNotFoundError:
             versions[dist] = None
     return {
+        "tree": str(ROOT),  # commit is None when this tree is not a git checkout (e.g. a git archive)
         "commit": _git("rev-parse", "HEAD") or None,
         "branch": _git("rev-parse", "--abbrev-ref", "HEAD") or None,
         "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
