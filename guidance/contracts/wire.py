@@ -278,9 +278,12 @@ class TickInputs(_Payload, kw_only=True):
                ``[1, 10000]``).
     state_t, state_n: the stamps of the states used, run-length coded in that same order:
                the next ``state_n[k]`` UAVs used samples stamped ``state_t[k]``.
-    extrapolated, extrapolated_age_s: the UAVs whose state was dead-reckoned to the tick, and
-               the age used: position = x + vx * age (every UAV with a state received before
-               the tick; a dropped UAV kept as a neighbour with age 2 stale_s).
+    state_age_s: the dead-reckoning age (s) of each run of ``state_t``/``state_n``: every state
+               is carried to the tick, position = x + vx * age (a run is split where the age
+               changes; a batch is one run). Empty in logs of daemons from before: then only
+               the ``extrapolated`` rows were dead-reckoned.
+    extrapolated, extrapolated_age_s: the UAVs whose state was stale (stale_s < age <= 2
+               stale_s) or dropped and kept as a neighbour (age 2 stale_s), and the age used.
     target_t:  the stamp of the target sample used; None when the tick held (``reason``).
     obstacles, obstacle_t, obstacle_age_s: the obstacles in the law's row order, the stamp
                of each sample used, and the dead-reckoning age used (0: as received).
@@ -295,6 +298,7 @@ class TickInputs(_Payload, kw_only=True):
     id_runs: list[Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]]
     state_t: list[float]
     state_n: list[Annotated[int, msgspec.Meta(ge=1)]]
+    state_age_s: list[float] = msgspec.field(default_factory=list)
     extrapolated: list[Id] = msgspec.field(default_factory=list)
     extrapolated_age_s: list[float] = msgspec.field(default_factory=list)
     target_t: float | None = None
@@ -316,13 +320,15 @@ class TickInputs(_Payload, kw_only=True):
             raise ValueError("schema: `id_runs` has an empty run or an id out of range")
         if len(self.state_t) != len(self.state_n) or sum(self.state_n) != sum(counts):
             raise ValueError("schema: `state_t`/`state_n` do not cover the ids")
+        if self.state_age_s and len(self.state_age_s) != len(self.state_t):
+            raise ValueError("schema: `state_age_s` differs in length from `state_t`")
         if self.slot_previous and len(self.slot_previous) != sum(counts):
             raise ValueError("schema: `slot_previous` does not cover the ids")
         if len(self.extrapolated) != len(self.extrapolated_age_s):
             raise ValueError("schema: `extrapolated_age_s` length differs from `extrapolated`")
         if not (len(self.obstacles) == len(self.obstacle_t) == len(self.obstacle_age_s)):
             raise ValueError("schema: obstacle columns differ in length")
-        for name in ("state_t", "extrapolated_age_s", "obstacle_t", "obstacle_age_s"):
+        for name in ("state_t", "state_age_s", "extrapolated_age_s", "obstacle_t", "obstacle_age_s"):
             if not all(map(math.isfinite, getattr(self, name))):
                 raise ValueError(f"non_finite: column `{name}`")
         if self.target_t is not None and not math.isfinite(self.target_t):
@@ -341,6 +347,15 @@ class TickInputs(_Payload, kw_only=True):
         out: list[float] = []
         for t, n in zip(self.state_t, self.state_n):
             out.extend([t] * n)
+        return out
+
+    def ages(self) -> list[float] | None:
+        """The dead-reckoning age of each UAV of :meth:`ids` (``state_age_s`` expanded); None if not recorded."""
+        if not self.state_age_s:
+            return None
+        out: list[float] = []
+        for a, n in zip(self.state_age_s, self.state_n):
+            out.extend([a] * n)
         return out
 
 

@@ -387,7 +387,7 @@ class GuidanceDaemon:
                           input_age_s=np.minimum(input_age, wire.MAX_SPEED_MPS), reason=reason, t=t, now=now,
                           positions=q_law, law_ids=law_ids, target=target_row, obstacles=obs_rows,
                           extrapolated_ids=st.ids[extrap], state_age_s=own_age,
-                          law_t=st.t[in_law], law_extrapolated=(dr_age > 0.0)[in_law], law_age_s=dr_age[in_law],
+                          law_t=st.t[in_law], law_extrapolated=(extrap | ghost)[in_law], law_age_s=dr_age[in_law],
                           target_t=None if target_row is None else tgt.payload.t,
                           obstacle_names=obs_names, obstacle_t=obs_t, obstacle_age_s=obs_dr,
                           slot=slot_own, slot_previous=previous, slot_resolve=resolve)
@@ -447,22 +447,24 @@ class GuidanceDaemon:
             self._inputs_pub.put(wire.encode(self.tick_inputs(r)))
 
     def tick_inputs(self, r: TickResult) -> wire.TickInputs:
-        """The :class:`wire.TickInputs` record of a tick: which samples, by stamp, the law was given."""
-        ids, stamps = r.law_ids, r.law_t
+        """The :class:`wire.TickInputs` record of a tick: which samples, by stamp, the law was given, and the
+        dead-reckoning age of each (one number per run of one stamp and one age: a batch is one run)."""
+        ids, stamps, ages = r.law_ids, r.law_t, r.law_age_s
         n = ids.shape[0]
         if n:
             cut = np.flatnonzero(np.diff(ids) != 1) + 1  # runs of consecutive ids
             starts = np.concatenate(([0], cut))
             id_runs = np.column_stack((ids[starts], np.diff(np.concatenate((starts, [n]))))).ravel().tolist()
-            cut = np.flatnonzero(stamps[1:] != stamps[:-1]) + 1  # runs of one stamp (a batch)
+            cut = np.flatnonzero((stamps[1:] != stamps[:-1]) | (ages[1:] != ages[:-1])) + 1  # one stamp, one age
             starts = np.concatenate(([0], cut))
             state_t = stamps[starts].tolist()
             state_n = np.diff(np.concatenate((starts, [n]))).tolist()
+            state_age_s = ages[starts].tolist()
         else:
-            id_runs, state_t, state_n = [], [], []
+            id_runs, state_t, state_n, state_age_s = [], [], [], []
         ex = r.law_extrapolated
         return wire.TickInputs(
-            t=r.t, shard=self.shard, id_runs=id_runs, state_t=state_t, state_n=state_n,
+            t=r.t, shard=self.shard, id_runs=id_runs, state_t=state_t, state_n=state_n, state_age_s=state_age_s,
             extrapolated=ids[ex].tolist(), extrapolated_age_s=r.law_age_s[ex].tolist(),
             target_t=r.target_t, reason=r.reason, obstacles=list(r.obstacle_names),
             obstacle_t=list(r.obstacle_t), obstacle_age_s=list(r.obstacle_age_s),

@@ -296,8 +296,9 @@ def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tupl
     ambiguous = 0
     st = np.empty((len(ids), 4))
     ex = dict(zip(rec.extrapolated, rec.extrapolated_age_s))
-    age = np.zeros(len(ids))
-    moved = np.zeros(len(ids), dtype=bool)
+    recorded_ages = rec.ages()  # every row's age (daemons that carry every state to the tick), or None
+    age = np.zeros(len(ids)) if recorded_ages is None else np.asarray(recorded_ages, dtype=np.float64)
+    moved = np.zeros(len(ids), dtype=bool) if recorded_ages is None else np.ones(len(ids), dtype=bool)
     get = c.state_by_stamp.get
     for k, (uid, stamp) in enumerate(zip(ids, rec.stamps())):
         row, amb = get(uid, stamp, before)

@@ -179,7 +179,7 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
         clock.t += 0.03
         r = d.tick_once()
         # Every state is carried to the tick by its age (0.03 s here), recorded per row for check.
-        assert r.law_ids.tolist() == ids and np.allclose(r.law_age_s, 0.03, atol=1e-4) and r.law_extrapolated.all()
+        assert r.law_ids.tolist() == ids and np.allclose(r.law_age_s, 0.03, atol=1e-4) and not r.law_extrapolated.any()
         q = freshness.dead_reckon(pos, vel, r.law_age_s, np.ones(len(ids), dtype=bool))
         expected = law.evaluate(q, np.array([-1.0, 0.2]), np.array([0.0, 1.0]), obstacles, sc.law_params)
         # Non-vacuous: both branches occur and an obstacle is within its band for someone.
@@ -509,14 +509,15 @@ def test_tick_inputs_name_the_samples_each_tick_used(sessions):
         assert rec.id_runs == [1, 2, 10, 5]  # slot order: 1, 2 (first heard), then the batch
         assert rec.ids() == r.law_ids.tolist() == [1, 2, 10, 11, 12, 13, 14]
         assert rec.state_t == [4000.1, 4010.2, 5010.0] and rec.state_n == [1, 1, 5]  # one run for the batch
-        # every state carried to the tick by its age: UAV 1's 0.8 s (stale), the others' 0.2 s
-        assert rec.extrapolated == [1, 2, 10, 11, 12, 13, 14]
-        assert rec.extrapolated_age_s == pytest.approx([0.8] + [0.2] * 6, abs=1e-9)
+        # every state carried to the tick by its age, one age per run: UAV 1's 0.8 s (stale), the others' 0.2 s
+        assert rec.state_age_s == pytest.approx([0.8, 0.2, 0.2], abs=1e-9)
+        assert rec.ages() == pytest.approx([0.8] + [0.2] * 6, abs=1e-9)
+        assert rec.extrapolated == [1] and rec.extrapolated_age_s == rec.state_age_s[:1]  # the stale one
         assert rec.target_t == 4011.0
         assert rec.obstacles == ["a", "b"] and rec.obstacle_t == [4002.0, 4012.5]
         assert rec.obstacle_age_s == [1000.8 - 1000.0, 0.0]
         # The record and the samples it names give the law's inputs exactly.
-        a1, a2 = rec.extrapolated_age_s[0:2]
+        a1, a2 = rec.state_age_s[0:2]
         q = np.array([[0.0 + 1.0 * a1, 0.0 + 0.5 * a1], [2.0 + 1.0 * a2, 0.0 + 0.5 * a2]]
                      + [[0.3 * i, 1.0] for i in range(10, 15)])  # the batch is at rest
         np.testing.assert_array_equal(r.positions, q)
