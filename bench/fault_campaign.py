@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -470,28 +471,24 @@ def fault_link(plan: Plan, loss: float = 0.2, jitter_ms: float = 200.0) -> Fault
     return _local_run(f"stand-in link: {loss:.0%} loss, {jitter_ms:g} ms jitter", plan, inject, extra={"sitl": args})
 
 
-LINK_LAG_S = 0.6  # s: the vehicle's lag 0.15 + twice the link's 0.2 s jitter + a 0.05 s tick
-
-
-def with_lag_cap(sc: Scenario, lag_s: float = LINK_LAG_S, accel_mps2: float | None = None) -> Scenario:
-    """``sc`` (a copy in its own file) with the lag-aware cap on: ``[law] lag_s``, ``accel_mps2`` (default the
-    scenario's ``[kinematics] accel_max_mps2``), written into the file and loaded again."""
+def without_lag_cap(sc: Scenario) -> Scenario:
+    """``sc`` (a copy in its own file) with the lag-aware cap taken out of ``[law]`` (the paper's law alone),
+    written into the file and loaded again."""
     from guidance.contracts.scenario import load_scenario
 
-    accel = sc.kinematics.accel_max_mps2 if accel_mps2 is None else accel_mps2
     path = Path(sc.path)
-    text = path.read_text()
-    if "\n[law]\n" not in text or "lag_s" in text:
-        raise ValueError(f"{path}: expected a [law] table without lag_s")
-    path.write_text(text.replace("\n[law]\n", f"\n[law]\nlag_s = {lag_s!r}\naccel_mps2 = {accel!r}\n", 1))
+    text, n = re.subn(r"(?m)^(lag_s|accel_mps2)\s*=.*\n", "", path.read_text())
+    if n != 2:
+        raise ValueError(f"{path}: expected [law] lag_s and accel_mps2 to take out")
+    path.write_text(text)
     return load_scenario(str(path), count=sc.count)
 
 
-def fault_link_lag(plan: Plan) -> FaultFigures:
-    """The link fault with the lag-aware cap set for the link's delay (docs/faults.md)."""
-    plan = Plan(with_lag_cap(plan.sc), plan.out, plan.at_s, plan.bringup_s)
+def fault_link_paper_law(plan: Plan) -> FaultFigures:
+    """The link fault with the paper's law alone, no lag-aware cap: what the cap is for (docs/faults.md)."""
+    plan = Plan(without_lag_cap(plan.sc), plan.out, plan.at_s, plan.bringup_s)
     fig = fault_link(plan)
-    fig.fault += f", lag-aware cap T = {LINK_LAG_S:g} s"
+    fig.fault += ", the paper's law alone (no lag-aware cap)"
     return fig
 
 
@@ -608,7 +605,7 @@ FAULTS = {
     "router-up": fault_router_up,
     "router-standalone": fault_router_standalone,
     "link": fault_link,
-    "link-lag": fault_link_lag,
+    "link-paper-law": fault_link_paper_law,
     "record-kill": fault_record_kill,
     "disk-full": fault_disk_full,
     "clock-jump": fault_clock_jump,

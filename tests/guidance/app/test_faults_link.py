@@ -8,8 +8,8 @@ seen only inside r = 2.5 m) is steered away too late: measured with the paper la
 was 0.12 to 0.33 m over five runs (docs/faults.md). The lag-aware cap
 (`[law] lag_s`, `accel_mps2`; guidance/lag.py) set for the link, T = the vehicle's lag
 0.15 s + twice the 0.2 s jitter + a tick 0.05 s = 0.6 s, bounds each closing speed by the
-room it leaves: 1.61 and 1.70 m in two campaign runs. This test flies that configuration
-over the faulty link and judges the stand-in's own positions (sitl/closest.py), not the
+room it leaves: 1.61 and 1.70 m in two campaign runs. swarm-20 now has that cap in its
+`[law]`; this test flies it over the faulty link and judges the stand-in's own positions (sitl/closest.py), not the
 telemetry, which the jitter makes late by different amounts per vehicle.
 """
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from bench.fault_campaign import fault_figures, with_lag_cap
+from bench.fault_campaign import fault_figures
 from bench.soak import scenario_copy
 from guidance.app.up import LocalStack
 from sitl.closest import closest_from_log
@@ -28,8 +28,8 @@ LINK = ["--loss-up", "0.2", "--loss-down", "0.2", "--jitter-ms", "200", "--fault
 
 
 def test_swarm_20_over_a_lossy_jittery_link_keeps_its_separation(tmp_path: Path) -> None:
-    sc = with_lag_cap(scenario_copy("swarm-20", tmp_path, duration_s=22.0))
-    assert sc.law.lag_s == 0.6 and sc.law.accel_mps2 == 10.0 and sc.run.duration_s == 22.0
+    sc = scenario_copy("swarm-20", tmp_path, duration_s=22.0)
+    assert sc.law.lag_s == 0.6 and sc.law.accel_mps2 == 10.0 and sc.run.duration_s == 22.0  # swarm-20's own cap
     stack = LocalStack(sc, tmp_path / "run")
     stack.parts["sitl"].argv.extend(LINK)
     try:

@@ -63,7 +63,8 @@ def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
     be at least half the offline one and within 1.25 m (half of r = 2.5 m) of it. The live
     loop is not deterministic (unsynchronised 20 Hz telemetry per vehicle, scheduling on a
     shared 2-core machine), and a minimum over a 20-body interaction is an extreme value:
-    over repeated runs here it moved between about 1.0 and 1.8 m, against 1.77 m offline.
+    over repeated runs here it moved between about 1.0 and 1.8 m, against 1.77 m offline
+    (before swarm-20 had its lag-aware cap; with it, offline gives 2.16 m).
     """
     proc, live, pids = _up("swarm-20", tmp_path / "run", timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
