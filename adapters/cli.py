@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in (("end_action", args.end_action), ("lost_action", args.lost_action)) if v}
     if changes:
         sc = msgspec.structs.replace(sc, bridge=msgspec.structs.replace(sc.bridge, **changes))
-    specs = vehicles_from_scenario(sc, args.vehicle, backend=args.backend, signing_key=bytes.fromhex(key_hex) if key_hex else None)
+    key = bytes.fromhex(key_hex) if key_hex else None
+    specs = vehicles_from_scenario(sc, args.vehicle, backend=args.backend, signing_key=key)
     if args.only_listed:
         listed = {uid for uid, _ in args.vehicle}
         specs = [s for s in specs if s.uav_id in listed]

@@ -308,7 +308,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     if key_hex is not None and args.vehicles != "sitl":
-        # Only the stand-in takes the key from the command line; a real SITL or an external vehicle would
+        # Only the stand-in takes the key from up; a real SITL or an external vehicle would
         # stay unsigned (no SETUP_SIGNING is sent) and the signed bridge would drop all its telemetry.
         raise ScenarioError(f"a signing key goes with --vehicles sitl: --vehicles {args.vehicles} would stay unsigned "
                             "and the bridge would drop its telemetry (set up signing on the vehicles, then give "

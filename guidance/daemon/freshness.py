@@ -119,8 +119,8 @@ def select_states(pos: np.ndarray, vel: np.ndarray, age_s: np.ndarray, stale_s: 
     usable = fresh | extrap
     # Every usable state is carried to the tick, not only stale ones: a state received 0.2 s
     # late (link jitter, a queue) is 0.4 m behind at 2 m/s, and the law would steer
-    # neighbours by where they were (measured at 20 % loss and 200 ms jitter: 0.02 m close
-    # approaches with every state "fresh"; docs/faults.md).
+    # neighbours by where they were. (It did not by itself make a link with 20 % loss and
+    # 200 ms jitter safe: that took the lag-aware cap, docs/faults.md.)
     dr_age = np.where(usable, reckoning_age(age_s), 0.0)
     # masks, not codes: at 10,000 UAVs every extra pass over the swarm shows in the tick
     return StateSelection(fresh, extrap, usable, dead_reckon(pos, vel, dr_age, usable), dr_age)
