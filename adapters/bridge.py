@@ -143,7 +143,7 @@ class Bridge:
             if v is not None and v.forward(now):
                 sp = setpoints.get(uid)
                 if sp is not None:
-                    sent_rx.append(sp.rx)
+                    sent_rx.append(sp.received)  # the receipt itself, not rx less a queue's lateness
         if sent_rx:
             done = time.monotonic()
             delays = self._fwd_delay

@@ -58,12 +58,17 @@ def absurd(vx: float, vy: float, t: float, max_speed_mps: float, now: float) -> 
 
 
 class SetpointIn:
-    """A received planar setpoint: swarm-frame velocity (m/s) and its receipt time (monotonic s)."""
+    """A received planar setpoint: swarm-frame velocity (m/s) and its receipt time (monotonic s).
 
-    __slots__ = ("vx", "vy", "rx", "t", "branch")
+    ``rx`` is what staleness is judged on: the bridge lowers it by the time a queue held the
+    sample back (``Bridge._judge``); ``received`` stays the receipt itself (for the forward-delay metric).
+    """
+
+    __slots__ = ("vx", "vy", "rx", "t", "branch", "received")
 
     def __init__(self, vx: float, vy: float, rx: float, t: float, branch: str) -> None:
         self.vx, self.vy, self.rx, self.t, self.branch = vx, vy, rx, t, branch
+        self.received = rx
 
 
 class ZenohIO:
