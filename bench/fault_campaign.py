@@ -38,6 +38,7 @@ from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import Scenario
 from guidance.offline.analysis import RunSeries, series_from_log, track_min_separation
 from guidance.runtime.processes import ChildProcess, poll_until
+from sitl.closest import closest_from_log
 
 __all__ = ["NetnsPair", "netns_unavailable", "ProcessStack", "FaultFigures", "fault_figures", "phase_timeline",
            "kill_restart", "fly"]
@@ -398,8 +399,6 @@ def _local_run(name: str, plan: Plan, inject, extra: dict[str, list[str]] | None
             probe_proc.stop(10.0)
     fig = fault_figures(name, log_path, plan.sc, start, end)
     fig.extra.update(more)
-    from sitl.closest import closest_from_log
-
     # The stand-in's own positions over the whole flight: the truth, where the logged tracks are
     # telemetry (late by up to the link's jitter, differently per vehicle).
     fig.extra["true_closest"] = closest_from_log(plan.out / "sitl.log")

@@ -295,10 +295,12 @@ def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tupl
     ids = rec.ids()
     ambiguous = 0
     st = np.empty((len(ids), 4))
-    ex = dict(zip(rec.extrapolated, rec.extrapolated_age_s))
-    recorded_ages = rec.ages()  # every row's age (daemons that carry every state to the tick), or None
-    age = np.zeros(len(ids)) if recorded_ages is None else np.asarray(recorded_ages, dtype=np.float64)
-    moved = np.zeros(len(ids), dtype=bool) if recorded_ages is None else np.ones(len(ids), dtype=bool)
+    recorded_ages = rec.ages()
+    if recorded_ages is not None:  # every row carried to the tick by its age (state_age_s)
+        age, moved, ex = np.asarray(recorded_ages, dtype=np.float64), np.ones(len(ids), dtype=bool), {}
+    else:  # a daemon from before: only the extrapolated rows were dead-reckoned
+        age, moved = np.zeros(len(ids)), np.zeros(len(ids), dtype=bool)
+        ex = dict(zip(rec.extrapolated, rec.extrapolated_age_s))
     get = c.state_by_stamp.get
     for k, (uid, stamp) in enumerate(zip(ids, rec.stamps())):
         row, amb = get(uid, stamp, before)
