@@ -4,16 +4,24 @@ Pure numpy/scipy: arrays in, arrays out, no I/O, no clock, no state kept between
 Three modes (scenario key ``[law] mode``; docs/swarm-modes.md):
 
 * ``"paper"``: :func:`guidance.law.evaluate` itself, untouched (the default).
-* ``"comoving"``: the paper's repelling branch (3.2) applied in the target's frame. An agent
-  with a neighbour closer than ``r`` is commanded the target's velocity plus the paper's
-  repulsion and obstacle term, then saturated at ``v_max``. Tracking agents get the paper's
-  command unchanged.
+* ``"comoving"``: the paper's repelling branch (3.2) applied in the target's frame, each
+  cluster drawn to the target as a whole. An agent with a neighbour closer than ``r`` is
+  commanded the target's velocity, plus its cluster's drift (:func:`cluster_drift`: a cluster
+  is a connected component of the pairs closer than ``r``; its drift is ``xi1`` times the
+  vector from its centroid to the target, capped at ``DRIFT_SHARE * (v_max - |v_tar|)``),
+  plus the paper's repulsion and obstacle term, through the safety layer, then saturated at
+  ``v_max``. Tracking agents get the paper's command unchanged. The drift is a departure
+  from issue 9's wording (target velocity plus repulsion only): without it a packed cluster
+  stays where it formed in the target's frame, off the target (docs/swarm-modes.md). Every
+  member of a cluster gets the same drift and a close pair is always in one cluster, so the
+  relative motion of close pairs, what Theorem 2 analyses, is the paper's.
 * ``"slots"``: the N points of a hexagonal lattice (spacing ``slot_spacing * r``) nearest
   the target are the slots. Agents are assigned to slots by a minimum-cost assignment
   (:func:`scipy.optimize.linear_sum_assignment`, squared distances) and each runs the paper's
   tracking law 3.1 with its slot as the target (moving with the target's velocity), obstacle
   term included. Rule 3.2 stays the safety layer: an agent with a neighbour closer than
-  ``r`` gets the comoving repelling command instead.
+  ``r`` gets the comoving repelling command instead, without the cluster drift (the slots
+  are what draws the swarm to the target there).
 
 The slot assignment depends only on the call's inputs (agent order included), so the
 daemon's shards, ``simulate`` and ``check`` compute the same one from the same inputs. With
@@ -21,7 +29,9 @@ as many slots as agents and squared-distance costs, translating the lattice with
 adds the same constant to every assignment's cost, so the target's motion alone never
 re-assigns a slot; agents that move straight toward their slots keep them too.
 
-Every law computation is a call to :func:`guidance.law.evaluate`; nothing of it is copied.
+Every law computation is a call to :func:`guidance.law.evaluate`; nothing of it is copied. The one
+term computed here is comoving's cluster drift: the mean over a cluster of the paper's attraction
+``xi1 (q_tar - q_i)`` (eq. 10's gradient), which the law does not compute for repelling agents.
 """
 
 from __future__ import annotations
@@ -33,11 +43,14 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from guidance import lag, law
 
-__all__ = ["CLEARANCE_FLOOR", "MODES", "SEPARATION_FLOOR", "SLOT_SPACING", "ModeResult", "REASSIGN_S", "SlotAssigner", "assign_slots", "evaluate", "free_slots", "keep_apart",
-           "keep_clear",            "lattice_offsets", "options", "packing_bound"]
+__all__ = ["CLEARANCE_FLOOR", "DRIFT_SHARE", "MODES", "SEPARATION_FLOOR", "SLOT_SPACING", "ModeResult", "REASSIGN_S",
+           "SlotAssigner", "assign_slots", "cluster_drift", "evaluate", "free_slots", "keep_apart", "keep_clear",
+           "lattice_offsets", "options", "packing_bound"]
 
 MODES = ("paper", "comoving", "slots")
 REASSIGN_S = 1.0  # s: the slot assignment is solved again at most this often (SlotAssigner)
@@ -53,6 +66,7 @@ CLEARANCE_FLOOR = 0.25  # the safety layer's floor on an agent's obstacle cleara
 SEPARATION_FLOOR = 0.5  # the safety layer's floor on a pair's distance, in units of r
 _APART_RATE = 1.0  # 1/s: an agent may close on a neighbour at most this times the room above the floor
 _APART_PASSES = 10  # rounds of the pairwise cut, all pairs at once (an agent with several neighbours)
+DRIFT_SHARE = 0.5  # mode comoving: a cluster's drift is capped at this share of the room v_max - |v_tar|
 
 
 @dataclass(frozen=True)
@@ -138,9 +152,14 @@ def _evaluate_mode(positions: np.ndarray, target_pos: np.ndarray, target_vel: np
                        dataclasses.replace(params, v_max=_NO_SATURATION), checked=False)
     repelling = raw.branch == law.REPELLING
     u = raw.setpoints.copy()
-    u[repelling] += target_vel  # 3.2 in the target's frame
     if repelling.any():
-        safe = keep_apart(keep_clear(u, positions, obstacles, CLEARANCE_FLOOR * params.rho0), positions, params.r)
+        pairs = law.close_pairs(positions, params.r)
+        u[repelling] += target_vel  # 3.2 in the target's frame
+        if mode == "comoving":  # ... and each cluster drawn to the target as a whole (slots: by its slots)
+            cap = DRIFT_SHARE * max(params.v_max - math.hypot(*np.asarray(target_vel, dtype=np.float64)), 0.0)
+            u[repelling] += cluster_drift(positions, target_pos, pairs, params.xi1, cap)[repelling]
+        safe = keep_apart(keep_clear(u, positions, obstacles, CLEARANCE_FLOOR * params.rho0), positions, params.r,
+                          pairs=pairs)
         u[repelling] = safe[repelling]
     slot = np.full(n, -1, dtype=np.int64)
     slot_pos = None
@@ -178,7 +197,8 @@ def _track_slots(q: np.ndarray, slots: np.ndarray, target_vel: np.ndarray, obsta
     return law.evaluate(q, slots, target_vel, obstacles, p_track, checked=False).setpoints
 
 
-def keep_apart(u: np.ndarray, q: np.ndarray, r: float) -> np.ndarray:
+def keep_apart(u: np.ndarray, q: np.ndarray, r: float,
+               pairs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The safety layer's pairwise cut: no pair closer than r closes faster than its room allows.
 
     For every pair closer than ``r`` (m), with n the unit vector from i to j, the rate at which
@@ -189,9 +209,10 @@ def keep_apart(u: np.ndarray, q: np.ndarray, r: float) -> np.ndarray:
     packed group instead of pressing two agents together. Why: the obstacle push of eq. 18 is
     not bounded while a neighbour's repulsion between 0.4 r and r is weak, so an agent driven
     by an obstacle came within 0.38 r of a neighbour (swarm-200). Up to ``_APART_PASSES`` rounds,
-    every pair cut at once, settle agents with several neighbours. Returns a new (N, 2) array.
+    every pair cut at once, settle agents with several neighbours. ``pairs``: ``law.close_pairs(q, r)``
+    if the caller has it already. Returns a new (N, 2) array.
     """
-    i, j = law.close_pairs(q, r)
+    i, j = law.close_pairs(q, r) if pairs is None else pairs
     out = np.array(u, dtype=np.float64, copy=True)
     if i.size == 0:
         return out
@@ -212,6 +233,33 @@ def keep_apart(u: np.ndarray, q: np.ndarray, r: float) -> np.ndarray:
             w = half * n[:, c]
             out[:, c] += np.bincount(j, w, size) - np.bincount(i, w, size)
     return out
+
+
+def cluster_drift(q: np.ndarray, target_pos: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], gain: float,
+                  cap: float) -> np.ndarray:
+    """Mode comoving's pull on repelling agents: one velocity per cluster, toward the target, (N, 2) m/s.
+
+    A cluster is a connected component of the graph whose edges are ``pairs`` (every pair
+    closer than ``r``, :func:`guidance.law.close_pairs`), found by
+    :func:`scipy.sparse.csgraph.connected_components`. Its velocity is the mean over its members
+    of the paper's attraction ``gain * (q_tar - q_i)`` (law 3.1's xi1 term, eq. 10), i.e. ``gain``
+    times the vector from the cluster's centroid to the target, capped at ``cap`` m/s. Every
+    member of a cluster gets the same velocity and a pair closer than ``r`` is always in one
+    cluster, so no close pair's relative motion changes: the cluster moves as a block.
+    An agent with no neighbour is a cluster of its own (its drift is its own attraction).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    n = q.shape[0]
+    i, j = pairs
+    graph = coo_matrix((np.ones(i.size), (i, j)), shape=(n, n))
+    count, label = connected_components(graph, directed=False)
+    pull = np.broadcast_to(np.asarray(target_pos, dtype=np.float64), q.shape) - q
+    size = np.bincount(label, minlength=count).astype(np.float64)
+    drift = np.column_stack([np.bincount(label, pull[:, c], count) for c in (0, 1)]) * (gain / size)[:, None]
+    speed = np.hypot(drift[:, 0], drift[:, 1])
+    over = speed > cap
+    drift[over] *= (cap / speed[over])[:, None]
+    return drift[label]
 
 
 def keep_clear(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, floor_m: float) -> np.ndarray:

@@ -63,7 +63,7 @@ def test_modes_are_deterministic(mode: str, n: int) -> None:
         assert np.unique(a.slot).size == n  # one agent per slot (lattice indices; obstacles block some)
 
 
-def test_comoving_is_the_target_velocity_plus_the_paper_repulsion() -> None:
+def test_comoving_is_the_target_velocity_plus_the_cluster_drift_plus_the_paper_repulsion() -> None:
     q, tp, tv, obs = _state(60, seed=3, box=12.0)
     got = modes.evaluate(q, tp, tv, obs, P, "comoving")
     paper = law.evaluate(q, tp, tv, obs, P)
@@ -72,13 +72,75 @@ def test_comoving_is_the_target_velocity_plus_the_paper_repulsion() -> None:
     assert rep.any() and (~rep).any()
     np.testing.assert_array_equal(got.setpoints[~rep], paper.setpoints[~rep])  # tracking: the paper's command
     u = raw.setpoints.copy()
-    u[rep] += tv  # 3.2 in the target's frame, then the safety layer's cuts
+    cap = modes.DRIFT_SHARE * (P.v_max - np.hypot(*tv))
+    drift = modes.cluster_drift(q, tp, law.close_pairs(q, P.r), P.xi1, cap)
+    assert np.hypot(*drift[rep].T).max() > 0.1  # the clusters are off the target: the drift has work to do
+    u[rep] += tv + drift[rep]  # 3.2 in the target's frame, each cluster drawn to the target, then the safety layer
     u = modes.keep_apart(modes.keep_clear(u, q, obs, modes.CLEARANCE_FLOOR * P.rho0), q, P.r)
     want = u[rep]
     speed = np.hypot(*want.T)
     want = np.where((speed > P.v_max)[:, None], want * (P.v_max / speed)[:, None], want)
     np.testing.assert_allclose(got.setpoints[rep], want, rtol=0, atol=1e-12)
 
+
+
+def _components(n: int, i: np.ndarray, j: np.ndarray) -> list[set[int]]:
+    """Connected components of the pair graph, by a plain flood fill (independent of scipy's)."""
+    nbrs: dict[int, set[int]] = {k: set() for k in range(n)}
+    for a, b in zip(i.tolist(), j.tolist()):
+        nbrs[a].add(b)
+        nbrs[b].add(a)
+    seen: set[int] = set()
+    out = []
+    for k in range(n):
+        if k in seen:
+            continue
+        comp, todo = set(), [k]
+        while todo:
+            a = todo.pop()
+            if a not in comp:
+                comp.add(a)
+                todo.extend(nbrs[a] - comp)
+        seen |= comp
+        out.append(comp)
+    return out
+
+
+def test_cluster_drift_is_one_capped_pull_per_cluster_toward_the_target() -> None:
+    rng = np.random.default_rng(11)
+    q = np.concatenate([rng.uniform(-6, 6, (40, 2)), rng.uniform(20, 26, (25, 2)), [[-40.0, 5.0]]])
+    tp = np.array([3.0, -1.0])
+    pairs = law.close_pairs(q, P.r)
+    comps = _components(q.shape[0], *pairs)
+    assert len(comps) >= 3 and max(len(c) for c in comps) >= 10
+    for cap in (1e9, 1.5):
+        got = modes.cluster_drift(q, tp, pairs, P.xi1, cap)
+        for comp in comps:
+            idx = sorted(comp)
+            want = P.xi1 * (tp - q[idx].mean(axis=0))  # the mean of the members' attraction xi1 (q_tar - q_i)
+            if np.hypot(*want) > cap:
+                want *= cap / np.hypot(*want)
+            np.testing.assert_allclose(got[idx], np.broadcast_to(want, (len(idx), 2)), rtol=0, atol=1e-12)
+    assert np.hypot(*got.T).max() == pytest.approx(1.5)  # the far ones are capped
+    # A pair closer than r is always in one cluster: the drift never changes a close pair's relative motion.
+    i, j = pairs
+    np.testing.assert_array_equal(got[i], got[j])
+
+
+def test_comoving_adds_a_common_motion_per_cluster_so_close_pairs_move_as_in_the_paper(monkeypatch) -> None:
+    """Without obstacles or saturation, comoving minus the issue's wording (no drift) is the drift itself:
+    the safety layer cuts relative speeds of close pairs only, which the drift does not change."""
+    q, tp, tv, _ = _state(70, seed=4, box=14.0)
+    free = dataclasses.replace(P, v_max=1e6)
+    with_drift = modes.evaluate(q, tp, tv, np.zeros((0, 5)), free, "comoving")
+    monkeypatch.setattr(modes, "DRIFT_SHARE", 0.0)
+    without = modes.evaluate(q, tp, tv, np.zeros((0, 5)), free, "comoving")
+    rep = with_drift.branch == law.REPELLING
+    assert rep.sum() > 20
+    drift = modes.cluster_drift(q, tp, law.close_pairs(q, P.r), P.xi1, 0.5 * (free.v_max - np.hypot(*tv)))
+    np.testing.assert_allclose(with_drift.setpoints[rep] - without.setpoints[rep], drift[rep], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(with_drift.setpoints[~rep], without.setpoints[~rep])
+    assert np.hypot(*drift[rep].T).min() > 0.05
 
 def test_keep_apart_bounds_every_close_pair_closing_rate_in_any_frame() -> None:
     rng = np.random.default_rng(7)
@@ -167,6 +229,24 @@ def test_modes_meet_the_goal_on_a_moving_target(moving_small, mode: str) -> None
     assert sep >= 0.4
     assert clear > 0.0
 
+
+
+@pytest.fixture(scope="module")
+def turning_small():
+    """moving-100 cut to 30 UAVs and 40 s: the swarm starts behind a target on a zigzag (a turn at 27 s), an
+    obstacle crosses the route; the comoving cluster forms behind the target."""
+    sc = load_scenario("moving-100", count=30)
+    return msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=40.0))
+
+
+def test_comoving_keeps_up_with_a_turning_target(turning_small, monkeypatch) -> None:
+    ratio, sep, clear = _goal(turning_small, "comoving")
+    assert ratio <= 1.5 and sep >= 0.4 and clear > 0.0
+    # The issue's wording alone (target velocity plus repulsion, no cluster drift): the packed cluster stays
+    # where it formed, behind the target, and the goal is missed.
+    monkeypatch.setattr(modes, "DRIFT_SHARE", 0.0)
+    ratio_issue, _, _ = _goal(turning_small, "comoving")
+    assert ratio_issue > 1.5
 
 @pytest.mark.parametrize(("mode", "lag"), [("comoving", False), ("slots", False), ("paper", True), ("slots", True)])
 def test_a_simulated_run_in_a_mode_checks_clean(mode: str, lag: bool, tmp_path: Path) -> None:
