@@ -62,6 +62,8 @@ MAX_RADIUS_M = 1.0e6
 
 Id = Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]
 Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+_SLOT_MAX = 2**31 - 1
+Slot = Annotated[int, msgspec.Meta(ge=-1, le=_SLOT_MAX)]  # a lattice slot (mode "slots"), -1 none
 
 
 class WireError(ValueError):
@@ -174,7 +176,7 @@ class Setpoint(_Payload, kw_only=True):
     branch: Branch
     input_age_s: float = 0.0
     reason: str = ""
-    slot: Annotated[int, msgspec.Meta(ge=-1, le=2**31 - 1)] = -1
+    slot: Slot = -1
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -248,19 +250,34 @@ class StateBatch(_Columns, kw_only=True):
 
 
 class SetpointBatch(_Columns, kw_only=True):
-    """A shard's setpoints in one message; branch per UAV is 0 tracking, 1 repelling, 2 hold."""
+    """A shard's setpoints in one message; branch per UAV is 0 tracking, 1 repelling, 2 hold.
+
+    slot: mode "slots" (docs/swarm-modes.md), the lattice slot each UAV tracks, one per id
+    (-1 none), as ``Setpoint.slot``; empty (absent) otherwise: no UAV has a slot.
+    """
 
     KIND = "setpoint-batch"
     vx: list[float]
     vy: list[float]
     branch: list[Annotated[int, msgspec.Meta(ge=0, le=2)]]
     input_age_s: list[float]
+    slot: list[Slot] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._check_columns(("vx", "vy", "input_age_s"), (), ("vx", "vy"))
         if len(self.branch) != len(self.ids):
             raise ValueError("schema: column `branch` length differs from `ids`")
+        if self.slot:
+            _check_slots(len(self.slot), len(self.ids), min(self.slot), max(self.slot))
+
+
+def _check_slots(count: int, n: int, low: int, high: int) -> None:
+    """SetpointBatch's check of a non-empty ``slot`` column (decode has checked each value's range already)."""
+    if count != n:
+        raise ValueError(f"schema: column `slot` has {count} values for {n} ids (one per id, or none)")
+    if low < -1 or high > _SLOT_MAX:
+        raise ValueError(f"schema: column `slot` holds a slot outside -1 to {_SLOT_MAX}")
 
 
 class TickInputs(_Payload, kw_only=True):
@@ -492,18 +509,28 @@ class _SetpointBatchLists(msgspec.Struct, kw_only=True):
     vy: list[float]
     branch: list[int]
     input_age_s: list[float]
+    slot: list[int]
 
 
 def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
-                          input_age_s: np.ndarray) -> bytes:
-    """The bytes of ``encode(SetpointBatch(t=t, ids=..., ...))`` from numpy columns.
+                          input_age_s: np.ndarray, slot: np.ndarray | None = None) -> bytes:
+    """The bytes of ``encode(SetpointBatch(t=t, ids=..., ..., slot=...))`` from numpy columns.
 
-    Checked as SetpointBatch checks them (same ValueError): lengths, finite values, speeds.
+    ``slot``: mode "slots", each row's slot (integers, -1 none); None or empty: no slots (``slot`` []).
+    Checked as SetpointBatch checks them (same ValueError): lengths, finite values, speeds, slots.
     """
     vx, vy, input_age_s = _setpoint_columns(t, ids, vx, vy, branch, input_age_s)
+    slots: list[int] = []
+    if slot is not None:
+        sl = np.asarray(slot)
+        if sl.ndim != 1 or (sl.size and not np.issubdtype(sl.dtype, np.integer)):
+            raise ValueError("schema: column `slot` must be one integer per id")
+        if sl.size:
+            _check_slots(sl.shape[0], len(ids), int(sl.min()), int(sl.max()))
+            slots = sl.tolist()
     return _encoder.encode(_SetpointBatchLists(
         v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).tolist(), vx=vx.tolist(), vy=vy.tolist(),
-        branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist()))
+        branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist(), slot=slots))
 
 
 def _setpoint_columns(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,

@@ -441,7 +441,7 @@ class GuidanceDaemon:
         if self._batch_pub is not None:
             # the bytes of wire.encode(SetpointBatch(...)), with its checks done in numpy
             self._batch_pub.put(wire.encode_setpoint_batch(r.t, r.ids, r.setpoints[:, 0], r.setpoints[:, 1],
-                                                           r.branch, r.input_age_s))
+                                                           r.branch, r.input_age_s, r.slot))
         self.setpoints_published += r.ids.shape[0]
         if self._inputs_pub is not None and r.ids.shape[0]:
             self._inputs_pub.put(wire.encode(self.tick_inputs(r)))

@@ -213,7 +213,8 @@ def write_run_log(result: SimResult, scenario: Scenario, path: str | Path, batch
                     vx=vel[:, 0].tolist(), vy=vel[:, 1].tolist(), vz=zeros), t)
                 w.write_payload(keys.setpoint_batch("simulate"), wire.SetpointBatch(
                     t=t, ids=list(result.ids), vx=sp[:, 0].tolist(), vy=sp[:, 1].tolist(),
-                    branch=result.branch[k].tolist(), input_age_s=zeros), t)
+                    branch=result.branch[k].tolist(), input_age_s=zeros,
+                    slot=result.slot[k].tolist() if result.slot is not None else []), t)
                 continue
             pos, vel, sp = result.positions[k].tolist(), result.velocities[k].tolist(), result.setpoints[k].tolist()
             br = result.branch[k].tolist()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -117,5 +118,31 @@ def test_absurd_setpoints_that_pass_decoding_are_dropped_and_counted(session_fac
         pub.put(k.setpoint(1), wire.encode(wire.Setpoint(t=time.time(), id=1, vx=over, vy=0.0, branch="tracking")))
         assert wait_until(lambda: io.setpoints[1].vx == over, 3.0, 0.01), io.drops
         assert io.drops["absurd_speed"] == 5
+    finally:
+        io.close()
+
+
+def test_a_batch_slot_column_is_validated_and_an_old_batch_without_one_still_forwards(session_factory):
+    """setpoints/{shard} with mode "slots"'s slot column: taken; with a malformed one (a length other than the ids',
+    a slot below -1): dropped whole and counted under "schema", as any malformed batch; a batch from a sender
+    from before the column (no `slot` key) is taken."""
+    io = ZenohIO(session_factory(), PREFIX, [1, 2])
+    pub = session_factory()
+    k = Keys(PREFIX)
+    try:
+        time.sleep(0.3)
+        cols = dict(v=1, ids=[1, 2], vx=[0.1, 0.2], vy=[0.0, 0.0], branch=[0, 1], input_age_s=[0.0, 0.0])
+        for bad in ([3], [3, -2], [3, 1.5]):
+            pub.put(k.setpoint_batch("shard0"), msgspec.json.encode({**cols, "t": time.time(), "slot": bad}))
+        assert wait_until(lambda: io.drops["schema"] == 3, 3.0, 0.01), io.drops
+        assert not io.setpoints and io.received == 0
+        pub.put(k.setpoint_batch("shard0"), msgspec.json.encode({**cols, "t": time.time()}))  # no slot key at all
+        assert wait_until(lambda: 1 in io.setpoints and 2 in io.setpoints, 3.0, 0.01), io.drops
+        assert (io.setpoints[2].vx, io.setpoints[2].branch) == (0.2, "repelling")
+        t = time.time()
+        pub.put(k.setpoint_batch("shard0"), wire.encode_setpoint_batch(
+            t, np.array([1, 2]), np.array([0.3, 0.4]), np.zeros(2), np.array([1, 0]), np.zeros(2), np.array([5, 0])))
+        assert wait_until(lambda: io.setpoints[1].t == t and io.setpoints[2].t == t, 3.0, 0.01), io.drops
+        assert (io.setpoints[1].vx, io.setpoints[2].vx, io.received) == (0.3, 0.4, 4) and io.drops["schema"] == 3
     finally:
         io.close()

@@ -36,6 +36,51 @@ def test_encode_setpoints_refuses_a_bad_slot_column(slot):
                               np.zeros(2), "", slot)
 
 
+_BATCH = dict(v=1, t=2.0, ids=[4, 5, 6], vx=[0.1, 0.2, 0.3], vy=[0.0, 0.0, 0.0], branch=[0, 1, 2],
+              input_age_s=[0.0, 0.0, 0.0])
+
+
+def test_a_setpoint_batch_carries_what_the_per_uav_setpoints_carry_slots_included():
+    """encode_setpoint_batch with a slot column: the bytes of SetpointBatch(..., slot=...), whose rows are the
+    per-UAV Setpoints encode_setpoints gives for the same columns (slot included)."""
+    ids, vx, vy = np.array([4, 5, 6]), np.array([0.1, 0.2, 0.3]), np.zeros(3)
+    branch, age, slot = np.array([0, 1, 2], dtype=np.int8), np.zeros(3), np.array([7, 0, -1])
+    raw = wire.encode_setpoint_batch(2.0, ids, vx, vy, branch, age, slot)
+    assert raw == wire.encode(wire.SetpointBatch(**_BATCH, slot=[7, 0, -1]))
+    b = wire.decode(raw, wire.SetpointBatch)
+    per_uav = [wire.decode(p, wire.Setpoint) for p in wire.encode_setpoints(2.0, ids, vx, vy, branch, age, "", slot)]
+    assert [(s.id, s.vx, s.vy, wire.BRANCH_CODES[s.branch], s.slot) for s in per_uav] == \
+        list(zip(b.ids, b.vx, b.vy, b.branch, b.slot))
+    # No slots (other modes): an empty column, as a SetpointBatch built without one.
+    assert wire.encode_setpoint_batch(2.0, ids, vx, vy, branch, age) == wire.encode(wire.SetpointBatch(**_BATCH))
+    assert wire.decode(wire.encode_setpoint_batch(2.0, ids, vx, vy, branch, age), wire.SetpointBatch).slot == []
+
+
+def test_a_setpoint_batch_from_before_the_slot_column_still_decodes():
+    b = wire.decode(msgspec.json.encode(_BATCH), wire.SetpointBatch)
+    assert b.slot == [] and b.ids == [4, 5, 6]
+
+
+@pytest.mark.parametrize(("slot", "detail"), [([1, 2], "column `slot` has 2 values for 3 ids"),
+                                              ([1, 2, 3, 4], "column `slot` has 4 values for 3 ids"),
+                                              ([0, -2, 1], ">= -1"), ([0, 2**31, 1], "<= 2147483647"),
+                                              ([0, 1.5, 1], "Expected `int`, got `float`"),
+                                              ([0, None, 1], "Expected `int`, got `null`"), (None, "got `null`"),
+                                              (3, "Expected `array`")])
+def test_a_malformed_slot_column_is_a_schema_error(slot, detail):
+    with pytest.raises(wire.WireError) as got:
+        wire.decode(msgspec.json.encode({**_BATCH, "slot": slot}), wire.SetpointBatch)
+    assert got.value.reason == "schema" and detail in got.value.detail and "slot" in got.value.detail
+
+
+@pytest.mark.parametrize("slot", [np.array([0.0, 1.0, 2.0]), np.array([1, 2]), np.array([[1, 2, 3]]),
+                                  np.array([0, -2, 1]), np.array([0, 2**31, 1]), np.array([True, False, True])])
+def test_encode_setpoint_batch_refuses_a_bad_slot_column(slot):
+    with pytest.raises(ValueError, match="^schema: column `slot`"):
+        wire.encode_setpoint_batch(2.0, np.array([4, 5, 6]), np.zeros(3), np.zeros(3), np.zeros(3, dtype=np.int8),
+                                   np.zeros(3), slot)
+
+
 @pytest.mark.parametrize("column, value, reason", [("vx", math.nan, "non_finite"), ("vy", 1e4, "magnitude"),
                                                    ("input_age_s", math.inf, "non_finite")])
 def test_encode_setpoints_refuses_what_setpoint_refuses(column, value, reason):

@@ -20,6 +20,8 @@ SAMPLES = [
     wire.StateBatch(t=1.0, ids=[1, 2], x=[0.0, 1.0], y=[0.0, 1.0], z=[0.0, 0.0], vx=[0.0, 0.0], vy=[0.0, 0.0],
                     vz=[0.0, 0.0]),
     wire.SetpointBatch(t=1.0, ids=[1, 2], vx=[0.0, 1.0], vy=[0.0, 1.0], branch=[0, 2], input_age_s=[0.0, 0.0]),
+    wire.SetpointBatch(t=1.0, ids=[1, 2], vx=[0.0, 1.0], vy=[0.0, 1.0], branch=[0, 1], input_age_s=[0.0, 0.0],
+                       slot=[4, -1]),
     wire.Target(t=3.0, x=1.0, y=2.0, vx=0.0, vy=1.0, st=0.5),
     wire.Target(t=3.0, x=1.0, y=2.0, vx=0.0, vy=1.0),
     wire.ObstacleState(t=3.0, name="rock-1", x=1.0, y=2.0, vx=0.0, vy=0.0, radius=0.2),

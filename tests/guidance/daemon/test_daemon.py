@@ -195,6 +195,7 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
         assert batch.ids == ids
         np.testing.assert_array_equal(np.c_[batch.vx, batch.vy], expected.setpoints)
         np.testing.assert_array_equal(batch.branch, expected.branch)
+        assert batch.slot == [] and all(got[i].slot == -1 for i in ids)  # mode "paper": no slots, either way
 
 
 def test_shard_uses_neighbours_outside_it_and_batched_states(sessions):
@@ -584,6 +585,37 @@ def test_world_clock_held_or_over_means_hold(sessions):
         r = d.tick_once()
         got = out.wait_tick(r.t, ids)
         assert all(sp.branch == "hold" for sp in got.values()) and "over" in got[1].reason
+
+
+def test_mode_slots_puts_the_same_slots_on_the_batch_as_on_the_per_uav_keys(sessions):
+    """publish "both" in mode slots: the batch's slot column is each UAV's Setpoint.slot (the mode's); on hold, none."""
+    base = scenario_for_test(stale_s=100.0, target_stale_s=0.5, obstacle_stale_s=100.0, obstacle_expiry_s=100.0)
+    sc = msgspec.structs.replace(base, law=msgspec.structs.replace(base.law, mode="slots"))
+    net, clock, ids, (pos, vel) = sessions(), SettableClock(1000.0), list(range(1, 25)), swarm(24, seed=3, box=3.0)
+    world, out = World(net, Keys(sc.prefix)), Collector(net, Keys(sc.prefix))
+    with GuidanceDaemon(sc, sessions(), uav_ids=range(1, 21), clock=clock, publish="both", claim_timeout_s=0.2) as d:
+        wait_subscribed(net, d)
+        world.states(ids, pos, vel)
+        world.target(1.0, -0.5, 0.2, 0.1)
+        expect_within(lambda: received(d) == 25, what="states and target")
+        r = d.tick_once()
+        own = list(range(1, 21))
+        got = out.wait_tick(r.t, own)
+        expect_within(lambda: any(b.t == r.t for b in out.batches), what="the batch")
+        batch = next(b for b in out.batches if b.t == r.t)
+        expected = modes.evaluate(pos, np.array([1.0, -0.5]), np.array([0.2, 0.1]), None, sc.law_params, "slots",
+                                  **modes.options(sc.law))
+        assert batch.ids == own
+        assert batch.slot == [got[i].slot for i in own] == expected.slot[:20].tolist()
+        assert len(set(batch.slot)) == 20 and min(batch.slot) >= 0  # a slot each (the shard's 20 of the 24)
+        # The target goes stale: a hold, no slot on either path.
+        clock.t += 1.0
+        r = d.tick_once()
+        assert r.reason
+        got = out.wait_tick(r.t, own)
+        expect_within(lambda: any(b.t == r.t for b in out.batches), what="the hold batch")
+        held = next(b for b in out.batches if b.t == r.t)
+        assert held.branch == [wire.HOLD] * 20 and held.slot == [] and all(got[i].slot == -1 for i in own)
 
 
 @pytest.mark.parametrize(("mode", "lag"), [("comoving", False), ("slots", False), ("paper", True)])

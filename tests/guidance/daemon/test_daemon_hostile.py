@@ -312,13 +312,21 @@ def test_encode_setpoint_batch_matches_the_struct_encode(n, data):
         vy = vy[:-1]  # a length mismatch
     branch = data.draw(st.lists(st.integers(0, 2), min_size=n, max_size=n))
     t = data.draw(st.floats(0, 2e9))
+    # mode "slots": a slot per row (-1 none), mostly valid; some out of range or of the wrong length; or none
+    slot = data.draw(st.one_of(st.none(), st.just([]),
+                               st.lists(st.one_of(st.integers(-1, 50), st.sampled_from([-2, 2**31 - 1, 2**31])),
+                                        min_size=max(n - 1, 0), max_size=n + 1)))
+    kw = {} if slot is None else {"slot": slot}
+    fast_slot = None if slot is None else np.array(slot, dtype=np.int64)
     try:
-        ref = wire.encode(wire.SetpointBatch(t=t, ids=list(range(n)), vx=vx, vy=vy, branch=branch, input_age_s=age))
+        ref = wire.encode(wire.SetpointBatch(t=t, ids=list(range(n)), vx=vx, vy=vy, branch=branch, input_age_s=age,
+                                             **kw))
     except ValueError as exc:
         with pytest.raises(ValueError) as got:
             wire.encode_setpoint_batch(t, np.arange(n), np.array(vx), np.array(vy), np.array(branch, dtype=np.int8),
-                                       np.array(age))
+                                       np.array(age), fast_slot)
         assert str(got.value) == str(exc)
         return
     assert wire.encode_setpoint_batch(t, np.arange(n), np.array(vx), np.array(vy), np.array(branch, dtype=np.int8),
-                                      np.array(age)) == ref
+                                      np.array(age), fast_slot) == ref
+    assert wire.decode(ref, wire.SetpointBatch).slot == (slot or [])  # and it decodes back to the same slots
