@@ -50,10 +50,10 @@ from guidance import lag, law
 
 __all__ = ["CLEARANCE_FLOOR", "DRIFT_SHARE", "MODES", "SEPARATION_FLOOR", "SLOT_SPACING", "ModeResult", "REASSIGN_S",
            "SlotAssigner", "assign_slots", "cluster_drift", "evaluate", "free_slots", "keep_apart", "keep_clear",
-           "lattice_offsets", "options", "packing_bound"]
+           "lattice_offsets", "options", "packing_bound", "slot_assigner"]
 
 MODES = ("paper", "comoving", "slots")
-REASSIGN_S = 1.0  # s: the slot assignment is solved again at most this often (SlotAssigner)
+REASSIGN_S = 1.0  # s: by default the slot assignment is solved again at most this often ([law] slot_reassign_s)
 HYSTERESIS = 0.5  # slot spacings: an agent's previous slot costs this much less (squared) in a new solve
 SLOT_SPACING = 1.1  # slot spacing in units of r: a little above r, so agents at their slots have no neighbour
 _NO_SATURATION = 1e300  # v_max that never saturates: the law's raw command
@@ -392,6 +392,8 @@ class SlotAssigner:
     """
 
     def __init__(self, period_s: float = REASSIGN_S) -> None:
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s: expected a finite number of seconds > 0, got {period_s!r}")
         self.period_s = float(period_s)
         self._slot: dict[int, int] = {}
         self._solved_at: float | None = None
@@ -408,6 +410,14 @@ class SlotAssigner:
         self._slot = dict(zip(np.asarray(ids, dtype=np.int64).tolist(), np.asarray(slot).tolist()))
         if resolved:
             self._solved_at = float(t)
+
+
+def slot_assigner(spec: object) -> SlotAssigner | None:
+    """The :class:`SlotAssigner` a scenario's ``[law]`` section (``Scenario.law``) asks for: in mode "slots", one
+    that solves again at most every ``slot_reassign_s``; None in the other modes (no slot state)."""
+    if spec.mode != "slots":  # type: ignore[attr-defined]
+        return None
+    return SlotAssigner(spec.slot_reassign_s)  # type: ignore[attr-defined]
 
 
 def _assign_dense(rel: np.ndarray, offsets: np.ndarray, a_idx: np.ndarray, s_idx: np.ndarray,

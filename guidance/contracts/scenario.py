@@ -202,6 +202,8 @@ class Law(_Section):
     mode: Literal["paper", "comoving", "slots"] = "paper"
     # Mode "slots": the lattice spacing of the slots, in units of r (a little above 1).
     slot_spacing: Annotated[float, msgspec.Meta(ge=1.0, le=3.0)] = 1.1
+    # Mode "slots": the slot assignment is solved again at most this often (s; guidance.modes.REASSIGN_S).
+    slot_reassign_s: Positive = 1.0
     # Lag-aware option (guidance.lag): the vehicles' setpoint-to-velocity lag plus the loop's
     # latency (s) and their braking acceleration (m/s^2). Both set: every command is capped so
     # the vehicle can stop short of its nearest neighbours and the obstacles. Unset: off.

@@ -142,7 +142,7 @@ class GuidanceDaemon:
         self.obstacle_expiry_s = g.obstacle_expiry_s
         self.params = scenario.law_params
         self.mode, self.mode_options = scenario.law.mode, modes.options(scenario.law)  # guidance.modes
-        self.slots = modes.SlotAssigner() if self.mode == "slots" else None  # slot state across ticks
+        self.slots = modes.slot_assigner(scenario.law)  # mode "slots": slot state across ticks, else None
 
         self.inputs = Inputs(self.keys, clock)
         self.claim = ShardClaim(shard=self.shard, uavs=self.spec, started=wall_clock(),

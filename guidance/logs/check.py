@@ -331,25 +331,39 @@ def _inputs_recorded(rec: wire.TickInputs, before: float, c: _Collected) -> tupl
     return (ids, q, target_row, obs), "", ambiguous
 
 
-def _evaluate(inputs: _Inputs, params: law.LawParams, spec: Law,
-              rec: wire.TickInputs | None = None) -> tuple[dict[int, tuple[float, float, int]], bool]:
-    """The setpoints the daemon should have sent; ``rec``: its record, whose slot state mode "slots" starts from."""
+_SlotState = tuple[list[int], np.ndarray, bool]  # the law's ids, their slots, whether the tick solved again
+_Expected = tuple[dict[int, tuple[float, float, int]], bool, "_SlotState | None"]
+
+
+def _evaluate(inputs: _Inputs, params: law.LawParams, spec: Law, rec: wire.TickInputs | None = None,
+              slots: modes.SlotAssigner | None = None, t: float = 0.0) -> _Expected:
+    """The setpoints the daemon should have sent, whether it held, and (mode "slots") the slots it used.
+
+    Mode "slots" starts from the daemon's slot state: its record ``rec`` when there is one, else
+    ``slots`` (check's own :class:`modes.SlotAssigner`, fed tick by tick, at tick time ``t``), else none.
+    """
     ids, q, target_row, obs = inputs
     if target_row is None:
-        return {uid: (0.0, 0.0, wire.HOLD) for uid in ids}, True
+        return {uid: (0.0, 0.0, wire.HOLD) for uid in ids}, True, None
     if not ids:
-        return {}, False
+        return {}, False, None
     # The scenario's mode (guidance.modes), on the inputs in the daemon's order: the slot assignment matches.
-    previous = np.asarray(rec.slot_previous, dtype=np.int64) if rec is not None and rec.slot_previous else None
+    if rec is not None:
+        previous = np.asarray(rec.slot_previous, dtype=np.int64) if rec.slot_previous else None
+        resolve = rec.slot_resolve
+    elif slots is not None:
+        previous, resolve = slots.before(ids, t)
+    else:
+        previous, resolve = None, True
     res = modes.evaluate(q, np.asarray(target_row[0:2]), np.asarray(target_row[2:4]), obs, params, spec.mode,
-                         previous=previous, resolve=True if rec is None else rec.slot_resolve, **modes.options(spec))
-    return {uid: (float(res.setpoints[i, 0]), float(res.setpoints[i, 1]), int(res.branch[i]))
-            for i, uid in enumerate(ids)}, False
+                         previous=previous, resolve=resolve, **modes.options(spec))
+    return ({uid: (float(res.setpoints[i, 0]), float(res.setpoints[i, 1]), int(res.branch[i]))
+             for i, uid in enumerate(ids)}, False, (ids, res.slot, resolve))
 
 
-def _recompute(when: float, params: law.LawParams, c: _Collected,
-               g: Guidance, spec: Law) -> tuple[dict[int, tuple[float, float, int]], bool]:
-    return _evaluate(_inputs_at(when, c, g), params, spec)
+def _recompute(when: float, params: law.LawParams, c: _Collected, g: Guidance, spec: Law,
+               slots: modes.SlotAssigner | None = None, t: float = 0.0) -> _Expected:
+    return _evaluate(_inputs_at(when, c, g), params, spec, slots=slots, t=t)
 
 
 def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: float = 0.005,
@@ -380,6 +394,9 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
     names = wire.BRANCH_NAMES
     missing_first = ""
     ambiguous = 0
+    # Mode "slots" on ticks without a record: the daemon's slot state rebuilt tick by tick, as it kept it
+    # (re-solved at most every [law] slot_reassign_s); a recorded tick's state is the daemon's own.
+    slots = modes.slot_assigner(spec)
     for tk in c.ticks:
         report.ticks += 1
         exact = False
@@ -392,9 +409,9 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
                 missing_first = missing_first or f"t = {tk.log_time - first_log:.3f} s: {missing}"
             else:
                 exact = True
-                expected, held = _evaluate(inputs, params, spec, got[1])
+                expected, held, used = _evaluate(inputs, params, spec, got[1])
         if not exact:
-            expected, held = _recompute(tk.t, params, c, g, spec)
+            expected, held, used = _recompute(tk.t, params, c, g, spec, slots, tk.t)
         report.exact_ticks += int(exact)
         report.reconstructed_ticks += int(not exact)
         report.hold_ticks += int(held)
@@ -412,8 +429,8 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
             if not exact and (d is None or d[0] > tol or d[1]):
                 if window_s > 0:
                     if alternatives is None:
-                        alternatives = [_recompute(tk.t - window_s, params, c, g, spec)[0],
-                                        _recompute(tk.t + window_s, params, c, g, spec)[0]]
+                        alternatives = [_recompute(tk.t - window_s, params, c, g, spec, slots, tk.t)[0],
+                                        _recompute(tk.t + window_s, params, c, g, spec, slots, tk.t)[0]]
                     for alt in alternatives:
                         a = diff(alt)
                         if a is not None and a[0] <= tol and not a[1]:
@@ -435,6 +452,8 @@ def check_run(runlog: RunLog, scenario: Scenario, tol: float = 1e-9, window_s: f
                     report.first_difference, report.first_difference_t_s = rec, rel
                 if report.worst is None or dist > report.worst.diff_mps:
                     report.worst = rec
+        if slots is not None and used is not None:
+            slots.after(*used, tk.t)  # the slots this tick used are where the next one starts
     if missing_first:
         report.problems.append(f"first tick whose inputs the log lacks: {missing_first}")
     if ambiguous:

@@ -117,7 +117,7 @@ def simulate(
     delay = int(round(kin.latency_s / dt))
     history = [q] * (delay + 1)  # the swarm as the law sees it, delay steps ago
     ids = scenario.uav_ids()
-    assigner = modes.SlotAssigner() if mode == "slots" else None  # slot state across ticks, as the daemon keeps it
+    assigner = modes.slot_assigner(scenario.law)  # mode "slots": slot state across ticks, as the daemon keeps it
     k = 0
     for step in range(steps + 1):
         t = float(times[step])

@@ -391,6 +391,52 @@ def test_slot_assigner_keeps_slots_between_solves_and_solves_at_a_bounded_rate()
     assert np.unique(forced.slot).size == 30
 
 
+@pytest.mark.parametrize("bad", ["slot_reassign_s = 0", "slot_reassign_s = -0.5", 'slot_reassign_s = "1s"',
+                                 "slot_reassign_s = inf"])
+def test_slot_reassign_s_is_a_law_key_and_a_bad_value_is_refused(tmp_path: Path, bad: str) -> None:
+    from guidance.contracts.scenario import ScenarioError
+
+    src = Path(load_scenario("paper-4.2a").path).read_text()
+    assert load_scenario("paper-4.2a").law.slot_reassign_s == modes.REASSIGN_S == 1.0  # the default
+    path = tmp_path / "bad.toml"
+    path.write_text(src.replace("\n[law]\n", f'\n[law]\nmode = "slots"\n{bad}\n'))
+    with pytest.raises(ScenarioError) as got:
+        load_scenario(str(path))
+    assert str(got.value).startswith(f"{path}: law.slot_reassign_s: ")
+    assert any(w in str(got.value) for w in ("> 0", "Expected `float`", "finite")), got.value
+    path.write_text(src.replace("\n[law]\n", '\n[law]\nmode = "slots"\nslot_reassign_s = 0.25\n'))
+    sc = load_scenario(str(path))
+    assert sc.law.slot_reassign_s == 0.25 and sc.law_params == load_scenario("paper-4.2a").law_params
+    assert modes.slot_assigner(sc.law).period_s == 0.25
+    assert modes.slot_assigner(msgspec.structs.replace(sc.law, mode="comoving")) is None
+    with pytest.raises(ValueError, match="period_s"):
+        modes.SlotAssigner(0.0)
+
+
+def test_check_reproduces_a_simulated_slots_run_with_its_own_reassignment_period(tmp_path: Path) -> None:
+    """check rebuilds the slot state of a log without tick records (a simulated one) with the scenario's
+    slot_reassign_s, read from the scenario embedded in the log: exact with it, not with another period."""
+    from guidance.logs.check import load_check_scenario
+
+    src = Path(load_scenario("moving-100").path).read_text()
+    assert 'mode = "slots"' in src and "slot_reassign_s" not in src
+    reports = {}
+    for period in (0.25, 1.0):
+        path = tmp_path / f"moving-{period}.toml"
+        path.write_text(src.replace('mode = "slots"', f'mode = "slots"\nslot_reassign_s = {period}'))
+        sc = load_scenario(str(path), count=30)
+        sc = msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=20.0))
+        rl = read_run_log(write_run_log(simulate(sc), sc, tmp_path / f"run-{period}.mcap"))
+        embedded = load_check_scenario(rl, None)
+        assert embedded.law.slot_reassign_s == period
+        other = msgspec.structs.replace(embedded, law=msgspec.structs.replace(embedded.law,
+                                                                              slot_reassign_s=1.25 - period))
+        reports[period] = (check_run(rl, embedded), check_run(rl, other))
+    for period, (own, other) in reports.items():
+        assert own.compared == 30 * 201 and own.agrees and own.differences == 0, (period, own.lines())
+        assert other.differences > 0, (period, other.lines())  # the period reaches check: another one differs
+
+
 def test_hysteresis_keeps_a_slot_against_a_marginal_gain() -> None:
     offsets = modes.lattice_offsets(2, 2.75)  # the centre and one neighbour 2.75 m east
     rel = np.array([[1.45, 0.0], [1.30, 0.0]])  # agent 0 slightly nearer the east slot...

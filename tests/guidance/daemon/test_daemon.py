@@ -618,6 +618,36 @@ def test_mode_slots_puts_the_same_slots_on_the_batch_as_on_the_per_uav_keys(sess
         assert held.branch == [wire.HOLD] * 20 and held.slot == [] and all(got[i].slot == -1 for i in own)
 
 
+def test_slot_reassign_s_sets_how_often_the_daemon_reassigns(sessions):
+    """[law] slot_reassign_s reaches the daemon's SlotAssigner: UAVs that trade places every 0.25 s get their slots
+    traded at every tick with a 0.25 s period, and keep them with 1.0 s; the ticks' records say which solved."""
+    base = scenario_for_test(stale_s=100.0, target_stale_s=100.0)
+    pos, still = swarm(30, seed=5, box=6.0)[0], np.zeros((30, 2))
+    ids = list(range(1, 31))
+    changes, resolved = {}, {}
+    for period in (0.25, 1.0):
+        sc = msgspec.structs.replace(base, law=msgspec.structs.replace(base.law, mode="slots", slot_reassign_s=period))
+        net, clock = sessions(), SettableClock(1000.0)
+        world, out = World(net, Keys(sc.prefix)), Collector(net, Keys(sc.prefix))
+        slots, records = [], []
+        with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
+            wait_subscribed(net, d)
+            world.target(0.5, 0.5, 0.0, 0.0)
+            for k in range(5):  # ticks 0.25 s apart; between them the UAVs trade places (k odd: reversed)
+                before = received(d)
+                world.states(ids, pos[::-1] if k % 2 else pos, still)
+                expect_within(lambda: received(d) >= before + 30, what=f"the states of tick {k}")
+                r = d.tick_once(t=2000.0 + 0.25 * k)
+                got = out.wait_tick(r.t, ids)
+                slots.append([got[i].slot for i in ids])
+                records.append(d.tick_inputs(r).slot_resolve)
+        changes[period] = sum(a != b for a, b in zip(slots, slots[1:]))
+        resolved[period] = records
+        assert all(min(s) >= 0 and len(set(s)) == 30 for s in slots)
+    assert resolved == {0.25: [True] * 5, 1.0: [True, False, False, False, True]}
+    assert changes == {0.25: 4, 1.0: 0}  # (at 1.0 s the UAVs are back where they were at 0 s: nothing to trade)
+
+
 @pytest.mark.parametrize(("mode", "lag"), [("comoving", False), ("slots", False), ("paper", True)])
 def test_a_swarm_mode_over_zenoh_equals_the_mode_and_shards_agree(sessions, mode, lag):
     """[law] mode (and the lag option) reach the daemon: setpoints are guidance.modes.evaluate's; shards agree."""
