@@ -55,6 +55,12 @@ them apart: the latency cost of TLS is the difference of the two rows.
 
     python -m bench.bench_pipeline --n 10 100 --seconds 5 --secure
 
+With ``--floor`` each N first runs ``bench.bench_floor`` (the same N keys through a router to a
+relay that sends each payload on as one datagram, with no guidance work at all), and each
+latency is also given as a ratio to that floor, measured minutes apart on the same machine.
+
+    python -m bench.bench_pipeline --n 100 --publish keys batch --seconds 5 --floor
+
 Goals for comparison (issue 5, not asserted): at N = 100 latency median <= 2 ms and
 p99 <= 10 ms; input age <= one telemetry period + 2 ms. Not a test: the figures depend on
 the machine and on whatever else runs on it.
@@ -527,12 +533,22 @@ def main() -> int:
     ap.add_argument("--json", metavar="FILE", help="where to write the results as JSON, with the commit and the machine "
                                                    "(default bench-pipeline-UTCSTAMP.json in the current directory)")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, tlogs, records)")
+    ap.add_argument("--floor", action="store_true",
+                    help="first measure, per N, the floor under it (bench.bench_floor: the same keys through the "
+                         "router with no guidance work) and report the latency as a ratio to it")
     args = ap.parse_args()
     about = provenance()  # before the run: the commit measured
     work = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     results = []
+    floors: dict[int, dict] = {}
     try:
         for n in args.n:
+            if args.floor:
+                from bench.bench_floor import run as run_floor
+
+                floors[n] = run_floor(n, 100, 20.0, False, work / f"{n}-floor")
+                print(f"N={n} floor (bench.bench_floor, no guidance work): latency median "
+                      f"{floors[n]['latency_ms']['median']:.2f} ms, p99 {floors[n]['latency_ms']['p99']:.2f} ms", flush=True)
             for publish in args.publish:
                 for secure in (False, True) if args.secure else (False,):
                     name = f"{n}-{publish}" + ("-mtls" if secure else "")
@@ -542,6 +558,10 @@ def main() -> int:
                     r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / name, publish, args.bridges,
                                 args.quiet_streams, secure)
                     r["load_average"] = {"before": load0, "after": load_average()}
+                    if n in floors:
+                        fl = floors[n]["latency_ms"]
+                        r["floor_latency_ms"] = fl
+                        r["latency_over_floor"] = {q: r["latency_ms"][q] / fl[q] for q in ("median", "p99")}
                     results.append(r)
                     print(json.dumps(r, indent=None, default=float), flush=True)
                     for f in (work / name).glob("*.tlog"):
@@ -554,6 +574,12 @@ def main() -> int:
             print(f"kept {work}")
     print()
     print(table(results))
+    for r in results:
+        if "floor_latency_ms" in r:
+            fl, x = r["floor_latency_ms"], r["latency_over_floor"]
+            print(f"N={r['n']} {r['publish']} {r['transport']}: latency {r['latency_ms']['median']:.2f} / "
+                  f"{r['latency_ms']['p99']:.2f} ms median / p99 = {x['median']:.2f}x / {x['p99']:.2f}x the floor "
+                  f"({fl['median']:.2f} / {fl['p99']:.2f} ms)")
     print("goals (issue 5, not asserted): N=100 latency median <= 2 ms, p99 <= 10 ms; "
           "input age <= telemetry period + 2 ms")
     out = Path(args.json or f"bench-pipeline-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.json")
