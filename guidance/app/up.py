@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -100,6 +101,52 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_up)
 
 
+class ViewFeed:
+    """The live view's subscriptions: Zenoh channel handlers drained by a thread of this process.
+
+    Never Python callbacks: in the open profile the view's session is the router's own, and a
+    callback runs on that session's receive path, which would then wait for this process's GIL
+    whenever the supervisor's own Python runs (a slow callback stalls the whole session: zenoh.md).
+    A ``RingChannel`` keeps the newest ``capacity`` samples inside Zenoh and never waits on
+    Python; the view wants the latest of each key anyway.
+
+    subscriptions: (key expression, handler of one sample, ring capacity) each.
+    """
+
+    def __init__(self, session: zenoh.Session, subscriptions: list[tuple[str, Callable[[zenoh.Sample], None], int]]) -> None:
+        self._subs = [(session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity)), on_sample)
+                      for key, on_sample, capacity in subscriptions]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._drain, name="view-feed", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            busy = False
+            for sub, on_sample in self._subs:
+                for _ in range(100_000):  # bounded: one key's burst cannot starve the others
+                    sample = sub.try_recv()
+                    if sample is None:
+                        break
+                    busy = True
+                    try:
+                        on_sample(sample)
+                    except Exception:  # the view must not die of one sample; the parts' logs judge the run
+                        log.exception("live view: a sample on %s", sample.key_expr)
+            if not busy:
+                self._stop.wait(0.01)
+
+    def undeclare(self) -> None:
+        """Stop the thread, then undeclare the subscribers (before their session closes)."""
+        self._stop.set()
+        self._thread.join(5.0)
+        for sub, _ in self._subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError as exc:  # already gone with a closed session
+                log.debug("undeclare: %s", exc)
+
+
 class LocalStack:
     """The parts of one local run: a router in this process, and record, sitl, daemon, bridge.
 
@@ -145,6 +192,11 @@ class LocalStack:
         bridge_args = ["--only-listed", *vehicle_args]
         if backend:
             bridge_args += ["--backend", backend]
+        if self.vehicles == "sitl" and not gcs_port and backend != "mavsdk":
+            # The stand-in's LOCAL_POSITION_NED and ATTITUDE have no reader here (no ground station
+            # port): stopping them cuts each vehicle's packets from 34.5 to 14.5 a second, for the
+            # stand-in and the bridge alike (docs/bridge.md, --quiet-streams).
+            bridge_args.append("--quiet-streams")
         # The parts' environments: the signing key goes there, not on command lines that ps shows every user;
         # and it is set or cleared for both the stand-in and the bridge, whatever up itself inherited.
         envs: dict[str, dict[str, str]] = {n: {} for n in self.ORDER}
@@ -225,11 +277,11 @@ class LocalStack:
                 time.sleep(0.5)  # let the recorder subscribe before anything is published
 
     def _subscribe_view(self) -> None:
-        prefix, v = self.sc.prefix, self.view
-        for key, cb in ((f"{prefix}/status/*", v.on_status), (f"{prefix}/state/*", v.on_state),
-                        (f"{prefix}/target", v.on_target), (f"{prefix}/obstacle/*", v.on_obstacle),
-                        (f"{prefix}/world", v.on_world), (f"{prefix}/metrics/**", v.on_metrics)):
-            self._subs.append(self.session.declare_subscriber(key, cb))
+        prefix, v, n = self.sc.prefix, self.view, self.sc.count
+        self._subs.append(ViewFeed(self.session, [
+            (f"{prefix}/status/*", v.on_status, 16 * n + 256), (f"{prefix}/state/*", v.on_state, 4 * n + 256),
+            (f"{prefix}/target", v.on_target, 64), (f"{prefix}/obstacle/*", v.on_obstacle, 256),
+            (f"{prefix}/world", v.on_world, 64), (f"{prefix}/metrics/**", v.on_metrics, 1024)]))
 
     def restart_router(self, down_s: float) -> None:
         """Close the router in this process, wait ``down_s`` (s), open it again on the same endpoint (a fault

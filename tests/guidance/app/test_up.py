@@ -120,3 +120,13 @@ def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> 
         assert held and "flying" in history[held[0]:], (uid, history)  # held, then resumed
     s = stack.summarize()
     assert s["passed"] is True, s
+
+
+def test_the_bridge_quiets_the_stand_ins_unread_streams_unless_a_ground_station_may_read_them(tmp_path: Path) -> None:
+    # Nothing in up reads LOCAL_POSITION_NED or ATTITUDE: with the stand-in the bridge stops them
+    # (docs/up.md); a ground station on --gcs-port, or MAVSDK (no per-stream request), keeps them.
+    sc = load_scenario("paper-4.2a")
+    assert "--quiet-streams" in LocalStack(sc, tmp_path / "a").parts["bridge"].argv
+    assert "--quiet-streams" not in LocalStack(sc, tmp_path / "b", gcs_port=14550).parts["bridge"].argv
+    assert "--quiet-streams" not in LocalStack(sc, tmp_path / "c", backend="mavsdk").parts["bridge"].argv
+    assert "--quiet-streams" not in LocalStack(sc, tmp_path / "d", vehicles="external").parts["bridge"].argv
