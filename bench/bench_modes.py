@@ -25,8 +25,10 @@ GOAL_RATIO, GOAL_SEPARATION_R = 1.5, 0.4  # issue 9: mean final distance <= 1.5 
 
 
 def measure(name: str, mode: str) -> dict[str, float]:
+    """One mode on one scenario, offline, on the paper's single integrator and without the lag-aware
+    option a scenario may declare for the stand-in's lagging vehicles (swarm-50): the modes alone."""
     sc = load_scenario(name)
-    sc = msgspec.structs.replace(sc, law=msgspec.structs.replace(sc.law, mode=mode))
+    sc = msgspec.structs.replace(sc, law=msgspec.structs.replace(sc.law, mode=mode, lag_s=None, accel_mps2=None))
     t0 = time.perf_counter()
     r = simulate(sc)
     elapsed = time.perf_counter() - t0

@@ -205,9 +205,11 @@ def test_slots_track_each_agent_to_its_slot_with_the_paper_law() -> None:
 
 @pytest.fixture(scope="module")
 def moving_small():
-    """swarm-50 cut to 20 UAVs and 40 s: a target on a circle, two crossing obstacles."""
+    """swarm-50 cut to 20 UAVs and 40 s: a target on a circle, two crossing obstacles; the modes alone
+    (without the lag-aware option swarm-50 declares for the stand-in's lagging vehicles)."""
     sc = load_scenario("swarm-50", count=20)
-    return msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=40.0))
+    return msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=40.0),
+                                   law=msgspec.structs.replace(sc.law, lag_s=None, accel_mps2=None))
 
 
 def _goal(sc, mode: str) -> tuple[float, float, float]:

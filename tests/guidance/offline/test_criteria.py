@@ -1,8 +1,10 @@
-"""The shipped paper-scale scenarios: their criteria pass, and fail with avoidance off.
+"""Every shipped scenario: its criteria pass, and fail with avoidance off.
 
 A criterion that lets a broken law pass is a defect: each scenario is run offline as
 shipped and with obstacle avoidance off (xi2 = 1e-9), neighbour avoidance off (r = 0.005 m)
 and both, and the broken variants must fail on the criterion that the broken part guards.
+The lag-aware option (``[law] lag_s``) keeps a margin to neighbours and obstacles of its
+own, so the broken variants run without it: "off" is all of that avoidance off.
 """
 
 from __future__ import annotations
@@ -25,8 +27,20 @@ from guidance.offline.analysis import (
 )
 from guidance.offline.simulate import simulate
 
-SCENARIOS = ["paper-4.1", "paper-4.2a", "paper-4.2b", "paper-4.2c", "crossing", "track-csv"]
-OFF = {"obstacle": {"xi2": 1e-9}, "neighbour": {"r": 0.005}, "both": {"xi2": 1e-9, "r": 0.005}}
+SCENARIOS = ["paper-4.1", "paper-4.2a", "paper-4.2b", "paper-4.2c", "crossing", "track-csv",
+             # metre scale: multicopters, lagging vehicles, the real-autopilot scenarios, large swarms and the modes
+             "swarm-20", "swarm-50", "swarm-200", "lag-3", "lag-20", "real-3", "real-10",
+             "moving-100", "chase-150", "weave-120"]
+_NO_LAG = {"lag_s": None, "accel_mps2": None}
+OFF = {"obstacle": {"xi2": 1e-9, **_NO_LAG}, "neighbour": {"r": 0.005, **_NO_LAG},
+       "both": {"xi2": 1e-9, "r": 0.005, **_NO_LAG}}
+# Scenarios whose obstacle never enters the influence band, so obstacle avoidance off changes nothing.
+OBSTACLE_NEVER_ENGAGES = {"paper-4.2b"}
+
+
+def test_every_shipped_scenario_is_judged_here() -> None:
+    shipped = {p.stem for p in (Path(__file__).resolve().parents[3] / "configs").glob("*.toml")}
+    assert shipped == set(SCENARIOS)
 
 
 @functools.cache
@@ -68,7 +82,7 @@ def test_neighbour_avoidance_off_fails(name: str) -> None:
 
 
 # Every shipped scenario with an obstacle but paper-4.2b (see the test after next); paper-4.1 has none.
-@pytest.mark.parametrize("name", ["paper-4.2a", "paper-4.2c", "crossing", "track-csv"])
+@pytest.mark.parametrize("name", [n for n in SCENARIOS if n != "paper-4.1" and n not in OBSTACLE_NEVER_ENGAGES])
 def test_obstacle_avoidance_off_fails(name: str) -> None:
     s = run(name, "obstacle")
     assert s["passed"] is False
