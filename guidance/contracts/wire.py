@@ -36,7 +36,13 @@ __all__ = [
     "encoding_of",
     "StateColumns",
     "decode_state_batch",
+    "SetpointColumns",
+    "decode_setpoint_batch",
     "encode_setpoint_batch",
+    "encode_batch",
+    "batch_form",
+    "batch_to_json",
+    "BATCH_FORMS",
     "encode_setpoints",
     "decode_states",
     "decode_setpoint",
@@ -411,12 +417,21 @@ _decoders: dict[type, msgspec.json.Decoder] = {}
 
 
 def encode(payload: _Payload) -> bytes:
-    """JSON bytes of a payload."""
+    """JSON bytes of a payload (a batch's binary form: :func:`encode_batch`)."""
     return _encoder.encode(payload)
 
 
-def encoding_of(kind: type[_Payload]) -> str:
-    """The Zenoh encoding string a payload type is put with."""
+# A batch (StateBatch, SetpointBatch) travels as JSON (the default) or in a binary form: a msgpack
+# map whose columns are raw little-endian numpy bytes (docs/wire-format.md, "Binary batches").
+BATCH_FORMS = ("json", "msgpack")
+
+
+def encoding_of(kind: type[_Payload], form: str = "json") -> str:
+    """The Zenoh encoding string a payload type is put with; ``form`` "msgpack": a batch's binary form."""
+    if form == "msgpack" and kind in (StateBatch, SetpointBatch):
+        return f"application/msgpack;swarm-guidance/{kind.KIND}/{kind.VERSION}"
+    if form != "json":
+        raise ValueError(f"form: {kind.__name__} travels as 'json' only, not {form!r}")
     return f"application/json;swarm-guidance/{kind.KIND}/{kind.VERSION}"
 
 
@@ -429,6 +444,11 @@ def decode(data: bytes | bytearray | memoryview, kind: type[P]) -> P:
     dec = _decoders.get(kind)
     if dec is None:
         dec = _decoders[kind] = msgspec.json.Decoder(kind)
+    return _decode_with(dec, data)
+
+
+def _decode_with(dec: msgspec.json.Decoder | msgspec.msgpack.Decoder, data: bytes | bytearray | memoryview):  # noqa: ANN202
+    """``dec.decode(data)``, msgspec's errors raised as WireError with the reason they name."""
     try:
         return dec.decode(data)
     except msgspec.ValidationError as exc:
@@ -474,10 +494,10 @@ class StateColumns(NamedTuple):
     vz: np.ndarray
 
 
-def _check_array(name: str, col: list, n: int, limit: float) -> np.ndarray:
+def _check_array(name: str, col: list | np.ndarray, n: int, limit: float) -> np.ndarray:
     if len(col) != n:
         _raise("schema", f"column `{name}` has {len(col)} values for {n} ids")
-    a = np.array(col, dtype=np.float64)
+    a = np.asarray(col, dtype=np.float64)
     if not np.isfinite(a).all():
         _raise("non_finite", f"column `{name}`")
     if n and np.abs(a).max() > limit:
@@ -487,7 +507,12 @@ def _check_array(name: str, col: list, n: int, limit: float) -> np.ndarray:
 
 def decode_state_batch(data: bytes | bytearray | memoryview) -> StateColumns:
     """``decode(data, StateBatch)`` as numpy columns: the same checks, in the same order, and
-    the same WireError reasons and details, at a fraction of the cost for large batches."""
+    the same WireError reasons and details, at a fraction of the cost for large batches.
+
+    Either form (:func:`batch_form`): a binary batch is read by :func:`_decode_state_batch_msgpack`,
+    its columns views of ``data`` (zero-copy, read-only), with the same checks and reasons."""
+    if batch_form(data) == "msgpack":
+        return _decode_state_batch_msgpack(data)
     b = decode(data, _StateBatchLists)
     if b.v != StateBatch.VERSION:
         _raise("version", f"{StateBatch.KIND} v{b.v} is not understood (this build reads v{StateBatch.VERSION})")
@@ -513,21 +538,26 @@ class _SetpointBatchLists(msgspec.Struct, kw_only=True):
 
 
 def encode_setpoint_batch(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
-                          input_age_s: np.ndarray, slot: np.ndarray | None = None) -> bytes:
-    """The bytes of ``encode(SetpointBatch(t=t, ids=..., ..., slot=...))`` from numpy columns.
+                          input_age_s: np.ndarray, slot: np.ndarray | None = None, form: str = "json") -> bytes:
+    """The bytes of ``encode(SetpointBatch(t=t, ids=..., ..., slot=...))`` from numpy columns
+    (``form`` "msgpack": of ``encode_batch(SetpointBatch(...), "msgpack")``, the binary form).
 
     ``slot``: mode "slots", each row's slot (integers, -1 none); None or empty: no slots (``slot`` []).
     Checked as SetpointBatch checks them (same ValueError): lengths, finite values, speeds, slots.
     """
     vx, vy, input_age_s = _setpoint_columns(t, ids, vx, vy, branch, input_age_s)
-    slots: list[int] = []
+    sl = np.zeros(0, dtype=np.int64)
     if slot is not None:
         sl = np.asarray(slot)
         if sl.ndim != 1 or (sl.size and not np.issubdtype(sl.dtype, np.integer)):
             raise ValueError("schema: column `slot` must be one integer per id")
         if sl.size:
             _check_slots(sl.shape[0], len(ids), int(sl.min()), int(sl.max()))
-            slots = sl.tolist()
+    if form == "msgpack":
+        return _encode_setpoint_batch_msgpack(t, ids, vx, vy, branch, input_age_s, sl)
+    if form != "json":
+        raise ValueError(f"form: expected one of {BATCH_FORMS}, got {form!r}")
+    slots: list[int] = sl.tolist()
     return _encoder.encode(_SetpointBatchLists(
         v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).tolist(), vx=vx.tolist(), vy=vy.tolist(),
         branch=np.asarray(branch).tolist(), input_age_s=input_age_s.tolist(), slot=slots))
@@ -556,6 +586,169 @@ def _setpoint_columns(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray,
     if len(branch) != n:
         raise ValueError("schema: column `branch` length differs from `ids`")
     return vx, vy, input_age_s
+
+
+# ----------------------------------------------------------------------------- binary batches
+# The binary form of StateBatch and SetpointBatch (docs/wire-format.md, "Binary batches"): a msgpack
+# map with the same keys, ``v`` and ``t`` as msgpack numbers, every column one msgpack ``bin`` of
+# raw little-endian 8-byte values (float64 '<f8'; ids, branch, slot int64 '<i8'). Decoding is one
+# np.frombuffer per column, a read-only view of the payload (no copy); the checks are the JSON
+# path's, in numpy, with the same WireError reasons (and, past the msgspec decode, the same details).
+_F8, _I8 = np.dtype("<f8"), np.dtype("<i8")
+_MSGPACK_MAP_FIRST = frozenset([*range(0x80, 0x90), 0xDE, 0xDF])  # fixmap, map 16, map 32
+_ID_MAX = 2**31 - 1
+_STATE_COLUMNS = ("x", "y", "z", "vx", "vy", "vz")
+
+
+def batch_form(data: bytes | bytearray | memoryview) -> str:
+    """The form of a batch payload, told from its first byte: "msgpack" when it opens a msgpack map
+    (0x80-0x8f, 0xde, 0xdf), else "json" (a JSON object opens with ``{`` after optional whitespace;
+    anything else then fails to decode as JSON, reason ``encoding``, as it did before binary batches)."""
+    return "msgpack" if len(data) and data[0] in _MSGPACK_MAP_FIRST else "json"
+
+
+def _binary_struct(kind: type[_Payload]) -> type[msgspec.Struct]:
+    """``kind``'s fields in its order, each list column a msgpack bin (decoded as a memoryview, a view of
+    the payload; an optional column's default is empty); ``v``, ``t`` as they are. No checks of its own."""
+    fields: list[tuple] = []
+    for f in msgspec.structs.fields(kind):
+        column = getattr(f.type, "__origin__", None) is list
+        typ = memoryview if column else f.type
+        if f.required:
+            fields.append((f.name, typ))
+        else:
+            fields.append((f.name, typ, b"" if column else f.default))
+    return msgspec.defstruct(f"_{kind.__name__}Bin", fields, kw_only=True, forbid_unknown_fields=False)
+
+
+_StateBatchBin = _binary_struct(StateBatch)  # v, t, ids, x, y, z, vx, vy, vz
+_SetpointBatchBin = _binary_struct(SetpointBatch)  # v, t, ids, vx, vy, branch, input_age_s, slot (b"": no slots)
+
+
+class SetpointColumns(NamedTuple):
+    """A validated SetpointBatch as numpy columns: ids, branch, slot (N,) int64 (slot (0,): no
+    slots), vx, vy, input_age_s (N,) float64."""
+
+    t: float
+    ids: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    branch: np.ndarray
+    input_age_s: np.ndarray
+    slot: np.ndarray
+
+
+_msgpack_encoder = msgspec.msgpack.Encoder()
+_state_bin_decoder = msgspec.msgpack.Decoder(_StateBatchBin)
+_setpoint_bin_decoder = msgspec.msgpack.Decoder(_SetpointBatchBin)
+
+
+def _bin_column(name: str, buf: memoryview | bytes, dtype: np.dtype) -> np.ndarray:
+    """A bin as its 8-byte values (a view); ``schema`` if its length is not a whole number of them."""
+    if len(buf) % 8:
+        _raise("schema", f"column `{name}` is {len(buf)} bytes, not a whole number of 8-byte values")
+    return np.frombuffer(buf, dtype=dtype)
+
+
+def _bin_ints(name: str, buf: memoryview | bytes, low: int, high: int) -> np.ndarray:
+    """An integer column (a view), each value in low..high as the JSON types require, else ``schema``."""
+    a = _bin_column(name, buf, _I8)
+    if a.size and (a.min() < low or a.max() > high):
+        k = int(np.flatnonzero((a < low) | (a > high))[0])
+        _raise("schema", f"`{name}[{k}]` is {int(a[k])}, outside {low} to {high}")
+    return a
+
+
+def _check_header(b: _StateBatchBin | _SetpointBatchBin, kind: type[_Payload]) -> None:
+    """_Payload.__post_init__'s checks, in its order: the version, then a finite ``t``."""
+    if b.v != kind.VERSION:
+        _raise("version", f"{kind.KIND} v{b.v} is not understood (this build reads v{kind.VERSION})")
+    if not math.isfinite(b.t):
+        _raise("non_finite", f"`t` is {b.t}")
+
+
+def _decode_state_batch_msgpack(data: bytes | bytearray | memoryview) -> StateColumns:
+    b = _decode_with(_state_bin_decoder, data)
+    ids = _bin_ints("ids", b.ids, 0, _ID_MAX)  # (JSON: msgspec's type checks, before __post_init__)
+    cols = [_bin_column(name, getattr(b, name), _F8) for name in _STATE_COLUMNS]
+    _check_header(b, StateBatch)
+    n = ids.shape[0]
+    for name, a in zip(_STATE_COLUMNS, cols):
+        _check_array(name, a, n, MAX_POSITION_M if name in ("x", "y", "z") else MAX_SPEED_MPS)
+    return StateColumns(float(b.t), ids, *cols)
+
+
+def _decode_setpoint_batch_msgpack(data: bytes | bytearray | memoryview) -> SetpointColumns:
+    b = _decode_with(_setpoint_bin_decoder, data)
+    ids = _bin_ints("ids", b.ids, 0, _ID_MAX)
+    vx, vy = _bin_column("vx", b.vx, _F8), _bin_column("vy", b.vy, _F8)
+    branch = _bin_ints("branch", b.branch, 0, HOLD)
+    age = _bin_column("input_age_s", b.input_age_s, _F8)
+    slot = _bin_ints("slot", b.slot, -1, _SLOT_MAX)
+    _check_header(b, SetpointBatch)
+    n = ids.shape[0]
+    for name, a, limit in (("vx", vx, MAX_SPEED_MPS), ("vy", vy, MAX_SPEED_MPS), ("input_age_s", age, math.inf)):
+        _check_array(name, a, n, limit)
+    if branch.shape[0] != n:
+        _raise("schema", "column `branch` length differs from `ids`")
+    if slot.size and slot.shape[0] != n:
+        _raise("schema", f"column `slot` has {slot.shape[0]} values for {n} ids (one per id, or none)")
+    return SetpointColumns(float(b.t), ids, vx, vy, branch, age, slot)
+
+
+def decode_setpoint_batch(data: bytes | bytearray | memoryview) -> SetpointColumns:
+    """``decode(data, SetpointBatch)`` as numpy columns, from either form (:func:`batch_form`): the
+    same checks and WireError reasons; a binary batch's columns are views of ``data`` (read-only)."""
+    if batch_form(data) == "msgpack":
+        return _decode_setpoint_batch_msgpack(data)
+    b = decode(data, SetpointBatch)
+    return SetpointColumns(b.t, np.asarray(b.ids, dtype=np.int64), np.asarray(b.vx, dtype=np.float64),
+                           np.asarray(b.vy, dtype=np.float64), np.asarray(b.branch, dtype=np.int64),
+                           np.asarray(b.input_age_s, dtype=np.float64), np.asarray(b.slot, dtype=np.int64))
+
+
+def _encode_setpoint_batch_msgpack(t: float, ids: np.ndarray, vx: np.ndarray, vy: np.ndarray, branch: np.ndarray,
+                                   input_age_s: np.ndarray, slot: np.ndarray) -> bytes:
+    """The binary form of columns already checked by encode_setpoint_batch."""
+    return _msgpack_encoder.encode(_SetpointBatchBin(
+        v=SetpointBatch.VERSION, t=float(t), ids=np.asarray(ids).astype(_I8).tobytes(), vx=vx.astype(_F8).tobytes(),
+        vy=vy.astype(_F8).tobytes(), branch=np.asarray(branch).astype(_I8).tobytes(),
+        input_age_s=input_age_s.astype(_F8).tobytes(), slot=slot.astype(_I8).tobytes()))
+
+
+def encode_batch(payload: StateBatch | SetpointBatch, form: str = "json") -> bytes:
+    """A batch's bytes in ``form``: "json" (``encode(payload)``) or "msgpack", the binary form."""
+    if form == "json":
+        return encode(payload)
+    if form != "msgpack":
+        raise ValueError(f"form: expected one of {BATCH_FORMS}, got {form!r}")
+    if isinstance(payload, StateBatch):
+        cols = {name: np.asarray(getattr(payload, name), dtype=_F8).tobytes() for name in _STATE_COLUMNS}
+        return _msgpack_encoder.encode(_StateBatchBin(
+            v=payload.v, t=payload.t, ids=np.asarray(payload.ids, dtype=_I8).tobytes(), **cols))
+    if isinstance(payload, SetpointBatch):
+        return _encode_setpoint_batch_msgpack(
+            payload.t, np.asarray(payload.ids, dtype=_I8), np.asarray(payload.vx, dtype=_F8),
+            np.asarray(payload.vy, dtype=_F8), np.asarray(payload.branch, dtype=_I8),
+            np.asarray(payload.input_age_s, dtype=_F8), np.asarray(payload.slot, dtype=_I8))
+    raise ValueError(f"form: {type(payload).__name__} travels as 'json' only")
+
+
+def batch_to_json(data: bytes | bytearray | memoryview, kind: type[StateBatch] | type[SetpointBatch]) -> bytes:
+    """A batch payload's JSON bytes: a JSON one as it is, a binary one checked (WireError) and given
+    as ``encode(kind(...))`` of the same values, as the run log stores every batch (docs/run-log.md)."""
+    if batch_form(data) == "json":
+        return bytes(data)
+    if kind is StateBatch:
+        c = _decode_state_batch_msgpack(data)
+        return _encoder.encode(_StateBatchLists(
+            v=StateBatch.VERSION, t=c.t, ids=c.ids.tolist(), **{name: getattr(c, name).tolist() for name in _STATE_COLUMNS}))
+    if kind is SetpointBatch:
+        p = _decode_setpoint_batch_msgpack(data)
+        return _encoder.encode(_SetpointBatchLists(
+            v=SetpointBatch.VERSION, t=p.t, ids=p.ids.tolist(), vx=p.vx.tolist(), vy=p.vy.tolist(),
+            branch=p.branch.tolist(), input_age_s=p.input_age_s.tolist(), slot=p.slot.tolist()))
+    raise ValueError(f"kind: {kind.__name__} is not a batch")
 
 
 # ----------------------------------------------------------------------------- per-UAV fast paths
