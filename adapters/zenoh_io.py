@@ -111,14 +111,6 @@ class ZenohIO:
         ]
 
     # ------------------------------------------------------------------ in (Zenoh's threads)
-    def _decode(self, sample: zenoh.Sample, kind: type):  # noqa: ANN202 - a wire payload or None
-        """The sample's payload as ``kind``, or None with the drop counted by reason."""
-        try:
-            return wire.decode(sample.payload.to_bytes(), kind)
-        except wire.WireError as exc:
-            self.drops[exc.reason] += 1
-            return None
-
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         rx = time.monotonic()
         try:
@@ -141,19 +133,23 @@ class ZenohIO:
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
         rx = time.monotonic()
-        b = self._decode(sample, wire.SetpointBatch)
-        if b is None:
+        try:
+            # = wire.decode(..., SetpointBatch) as columns, JSON or the binary form (msgpack), told from the first byte
+            b = wire.decode_setpoint_batch(sample.payload.to_bytes())
+        except wire.WireError as exc:
+            self.drops[exc.reason] += 1
             return
         mine = []
         now = time.time()
-        for i, uid in enumerate(b.ids):
+        t, vxs, vys, branches = b.t, b.vx.tolist(), b.vy.tolist(), b.branch.tolist()
+        for i, uid in enumerate(b.ids.tolist()):
             if uid in self.ids:
-                why = absurd(b.vx[i], b.vy[i], b.t, self.max_speed_mps, now)
+                why = absurd(vxs[i], vys[i], t, self.max_speed_mps, now)
                 if why:
-                    self._absurd(why, str(sample.key_expr), f"UAV {uid} vx {b.vx[i]:g} vy {b.vy[i]:g} m/s, t {b.t:.3f}")
+                    self._absurd(why, str(sample.key_expr), f"UAV {uid} vx {vxs[i]:g} vy {vys[i]:g} m/s, t {t:.3f}")
                     continue
                 self.received += 1
-                self.setpoints[uid] = SetpointIn(b.vx[i], b.vy[i], rx, b.t, wire.BRANCH_NAMES[b.branch[i]])
+                self.setpoints[uid] = SetpointIn(vxs[i], vys[i], rx, t, wire.BRANCH_NAMES[branches[i]])
                 mine.append(uid)
         if mine:
             self._note_fresh(mine)

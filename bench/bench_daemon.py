@@ -19,6 +19,11 @@ and a setpoint subscriber counts what comes back. After a warm-up it measures, o
 ``--no-inputs`` runs the daemon without its per-tick ``TickInputs`` record (on by
 default), to measure what the record costs.
 
+``--batch-encoding json msgpack`` (mode "batch"): the form of both batches, the publisher's
+StateBatch and the daemon's SetpointBatch (``--batch-encoding``): JSON (the default) or the
+binary form (docs/wire-format.md); with both, each N runs once in each form, baseline and new
+path in the same run. The table's ``enc`` column and the JSON's ``batch_encoding`` say which.
+
 The payloads are encoded once; only the loop and Zenoh run in the measured window.
 Output: a table, and JSON with ``--json FILE``. Not a test: figures depend on the machine.
 """
@@ -50,11 +55,23 @@ class _Ids(msgspec.Struct):
     ids: list[int]
 
 
+class _IdsBin(msgspec.Struct):
+    ids: memoryview
+
+
 _ids_only = msgspec.json.Decoder(_Ids)
+_ids_only_bin = msgspec.msgpack.Decoder(_IdsBin)
+
+
+def _rows(raw: bytes) -> int:
+    """How many rows a SetpointBatch has, in either form, reading its ids only."""
+    if wire.batch_form(raw) == "msgpack":
+        return len(_ids_only_bin.decode(raw).ids) // 8
+    return len(_ids_only.decode(raw).ids)
 
 
 def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float,
-            daemon_args: list[str] | None = None) -> dict:
+            daemon_args: list[str] | None = None, batch_encoding: str = "json") -> dict:
     keys = Keys(load_scenario(SCENARIO).prefix)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(router_config([ep]))
@@ -72,7 +89,7 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
         # Only the ids: a full SetpointBatch check of 10,000 rows would hold this process's GIL
         # for ~10 ms a message, and with BLOCK the router could then hold back the daemon's put.
         received["batches"] += 1
-        received["setpoints"] += len(_ids_only.decode(s.payload.to_bytes()).ids)
+        received["setpoints"] += _rows(s.payload.to_bytes())
 
     subs = [net.declare_subscriber(keys.setpoint("*"), on_sp),
             net.declare_subscriber(keys.setpoint_batch("*"), on_batch),
@@ -86,10 +103,11 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
         payloads = [wire.encode(wire.UavState(t=now, id=i, x=float(x), y=float(y), vx=0.0, vy=0.0))
                     for i, (x, y) in zip(ids, pos.tolist())]
     else:
-        pubs = [net.declare_publisher(keys.state_batch("bench"), encoding=wire.encoding_of(wire.StateBatch),
-                                      congestion_control=block)]
-        payloads = [wire.encode(wire.StateBatch(t=now, ids=ids, x=pos[:, 0].tolist(), y=pos[:, 1].tolist(),
-                                                z=[0.0] * n, vx=[0.0] * n, vy=[0.0] * n, vz=[0.0] * n))]
+        pubs = [net.declare_publisher(keys.state_batch("bench"),
+                                      encoding=wire.encoding_of(wire.StateBatch, batch_encoding), congestion_control=block)]
+        payloads = [wire.encode_batch(wire.StateBatch(t=now, ids=ids, x=pos[:, 0].tolist(), y=pos[:, 1].tolist(),
+                                                      z=[0.0] * n, vx=[0.0] * n, vy=[0.0] * n, vz=[0.0] * n),
+                                      batch_encoding)]
     target = wire.encode(wire.Target(t=now, x=-5.0, y=-5.0, vx=0.5, vy=0.0))
     stop = threading.Event()
     published = {"states": 0, "late": 0}
@@ -113,7 +131,7 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
 
     extra = ["--metrics-period", "1", "--rate", str(tick_hz)]
     if mode == "batch":
-        extra.append("--batch")
+        extra += ["--batch", "--batch-encoding", batch_encoding]
     extra += daemon_args or []
     daemon = start_daemon(SCENARIO, connect=ep, extra=extra)
     pub_thread = threading.Thread(target=publish, daemon=True)
@@ -146,6 +164,8 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
     return {
         "n": n,
         "mode": mode,
+        "batch_encoding": batch_encoding if mode == "batch" else None,
+        "state_batch_bytes": len(payloads[0]) if mode == "batch" else None,
         "seconds": round(wall, 2),
         "cpu_share_of_one_core": round((c1 - c0) / wall, 3),
         "ticks": last.get("ticks", 0) - base.get("ticks", 0),
@@ -178,21 +198,24 @@ def main() -> int:
     ap.add_argument("--tick-hz", type=float, default=20.0, help="the daemon's --rate")
     ap.add_argument("--no-inputs", action="store_true",
                     help="run the daemon with --no-inputs (no per-tick TickInputs record), to measure its cost")
+    ap.add_argument("--batch-encoding", nargs="+", choices=list(wire.BATCH_FORMS), default=["json"],
+                    help="mode batch: the batches' form(s), json (default) and/or msgpack; each N and form runs once")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     rows = []
     for n in args.n:
         for mode in args.modes:
-            row = run_one(n, mode, args.seconds, args.warmup, args.state_hz, args.tick_hz,
-                          ["--no-inputs"] if args.no_inputs else [])
-            row["tick_inputs"] = not args.no_inputs
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            for enc in (args.batch_encoding if mode == "batch" else ["json"]):
+                row = run_one(n, mode, args.seconds, args.warmup, args.state_hz, args.tick_hz,
+                              ["--no-inputs"] if args.no_inputs else [], batch_encoding=enc)
+                row["tick_inputs"] = not args.no_inputs
+                rows.append(row)
+                print(json.dumps(row), flush=True)
     print()
-    print(f"{'N':>6} {'mode':>5} {'CPU':>6} {'ticks':>6} {'overruns':>8} {'tick p50':>9} {'tick p99':>9} "
+    print(f"{'N':>6} {'mode':>5} {'enc':>7} {'CPU':>6} {'ticks':>6} {'overruns':>8} {'tick p50':>9} {'tick p99':>9} "
           f"{'age p50':>8} {'age max':>8} {'states/s':>9} {'setpts/s':>9}")
     for r in rows:
-        print(f"{r['n']:>6} {r['mode']:>5} {100 * r['cpu_share_of_one_core']:>5.1f}% {r['ticks']:>6} {r['overruns']:>8} "
+        print(f"{r['n']:>6} {r['mode']:>5} {r['batch_encoding'] or '-':>7} {100 * r['cpu_share_of_one_core']:>5.1f}% {r['ticks']:>6} {r['overruns']:>8} "
               f"{r['tick_p50_ms']:>7}ms {r['tick_p99_ms']:>7}ms {r['state_age_p50_ms']:>6}ms {r['state_age_max_ms']:>6}ms "
               f"{r['states_published_per_s']:>9} {r['setpoints_received_per_s']:>9}")
     if args.json:

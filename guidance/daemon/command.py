@@ -1,4 +1,4 @@
-"""``swarm-guidance daemon SCENARIO [--uavs 1-50,60] [--shard NAME] [--batch]``: the daemon as a process."""
+"""``swarm-guidance daemon SCENARIO [--uavs 1-50,60] [--shard NAME] [--batch [--batch-encoding msgpack]]``: the daemon as a process."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import math
 import sys
 
 from guidance.contracts.scenario import load_scenario
+from guidance.contracts.wire import BATCH_FORMS
 from guidance.daemon.service import GuidanceDaemon
 from guidance.daemon.shards import ClaimConflict, parse_uav_spec
 from guidance.runtime.signals import stop_on_signals
@@ -36,6 +37,9 @@ def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", action="store_true", help="publish one SetpointBatch per tick on setpoints/{shard} "
                                                        "instead of per-UAV keys (same as --publish batch)")
     p.add_argument("--publish", choices=["keys", "batch", "both"], help="where setpoints go (default: keys)")
+    p.add_argument("--batch-encoding", choices=list(BATCH_FORMS), metavar="{json,msgpack}",
+                   help="the SetpointBatch's form with --batch / --publish batch|both: json (default) or msgpack, "
+                        "the binary form (docs/wire-format.md); state batches are read in either form")
     p.add_argument("--rate", type=float, metavar="HZ", help="tick rate (default: the scenario's rates.guidance_hz)")
     p.add_argument("--no-inputs", dest="publish_inputs", action="store_false",
                    help="do not publish the per-tick TickInputs record on inputs/{shard} (check then falls back "
@@ -57,6 +61,10 @@ def run_daemon(args: argparse.Namespace) -> int:
         print(f"swarm-guidance daemon: {exc}", file=sys.stderr)
         return 2
     publish = args.publish or ("batch" if args.batch else "keys")
+    if args.batch_encoding is not None and publish == "keys":
+        print(f"swarm-guidance daemon: --batch-encoding {args.batch_encoding}: needs --batch or --publish batch|both "
+              "(per-UAV setpoints are JSON)", file=sys.stderr)
+        return 2
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
         print(f"swarm-guidance daemon: --rate {args.rate}: expected a positive rate", file=sys.stderr)
         return 2
@@ -65,7 +73,8 @@ def run_daemon(args: argparse.Namespace) -> int:
         try:
             daemon = GuidanceDaemon(scenario, session, uav_ids=uav_ids, shard=args.shard, publish=publish,
                                     rate_hz=args.rate, metrics_period_s=args.metrics_period,
-                                    claim_timeout_s=args.claim_timeout, publish_inputs=args.publish_inputs)
+                                    claim_timeout_s=args.claim_timeout, publish_inputs=args.publish_inputs,
+                                    batch_encoding=args.batch_encoding or "json")
             try:
                 daemon.start()
             except ClaimConflict as exc:

@@ -264,7 +264,9 @@ class Inputs:
         return rx - late
 
     def _take_batch(self, key: str, raw: bytes, rx: float) -> None:
-        b = wire.decode_state_batch(raw)  # = wire.decode(raw, StateBatch), checked in numpy
+        # = wire.decode(raw, StateBatch), checked in numpy; JSON or the binary form (msgpack), told
+        # from the first byte (wire.batch_form): a binary batch's columns are views of raw (no copy)
+        b = wire.decode_state_batch(raw)
         rx = self._received_at(key, rx, b.t)
         ids = b.ids
         # A source usually sends the same ids in the same order: reuse its checked slots.
@@ -276,7 +278,7 @@ class Inputs:
                 raise wire.WireError("schema", "a state batch lists the same id twice")
             slots = self.states.slots_for(ids)
             if len(self._batch_slots) < 1024:
-                self._batch_slots[key] = (ids, slots)
+                self._batch_slots[key] = (ids.copy(), slots)  # (a binary batch's ids are a view of raw)
         pos = np.stack([b.x, b.y], axis=1)
         vel = np.stack([b.vx, b.vy], axis=1)
         self.states.update_slots(slots, pos.reshape(-1, 2), vel.reshape(-1, 2), rx, b.t)

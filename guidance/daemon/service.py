@@ -96,6 +96,8 @@ class GuidanceDaemon:
     clock:    receiver's clock (s) for receipt and staleness; wall_clock stamps ``t``.
     claim_timeout_s: how long :meth:`start` waits for other shards to answer.
     publish_inputs: put a :class:`wire.TickInputs` per tick on ``inputs/{shard}`` (for ``check``).
+    batch_encoding: the form of the SetpointBatch ("json", the default, or "msgpack", the binary form;
+              docs/wire-format.md). State batches are read in either form, whichever arrives.
 
     Call :meth:`start` (declares everything, refuses a duplicate claim by raising
     :class:`ClaimConflict`), then :meth:`tick_once` or :meth:`run`, then :meth:`close`.
@@ -114,9 +116,13 @@ class GuidanceDaemon:
         metrics_period_s: float = 1.0,
         claim_timeout_s: float = 1.0,
         publish_inputs: bool = True,
+        batch_encoding: str = "json",
     ) -> None:
         if publish not in ("keys", "batch", "both"):
             raise ValueError(f"publish: expected 'keys', 'batch' or 'both', got {publish!r}")
+        if batch_encoding not in wire.BATCH_FORMS:
+            raise ValueError(f"batch_encoding: expected one of {', '.join(wire.BATCH_FORMS)}, got {batch_encoding!r}")
+        self.batch_encoding = batch_encoding
         self.scenario = scenario
         self.session = session
         self.keys = Keys(scenario.prefix)
@@ -197,7 +203,8 @@ class GuidanceDaemon:
         block = zenoh.CongestionControl.BLOCK  # DROP, the default, loses samples silently
         if self.publish in ("batch", "both"):
             self._batch_pub = s.declare_publisher(
-                k.setpoint_batch(self.shard), encoding=wire.encoding_of(wire.SetpointBatch), congestion_control=block)
+                k.setpoint_batch(self.shard), encoding=wire.encoding_of(wire.SetpointBatch, self.batch_encoding),
+                congestion_control=block)
         if self.uav_ids is not None and self.publish in ("keys", "both"):
             for uav in sorted(self.uav_ids):
                 self._publisher(uav)
@@ -207,8 +214,9 @@ class GuidanceDaemon:
         self._metrics_pub = s.declare_publisher(k.metrics("guidance", self.shard), encoding=wire.encoding_of(wire.Metrics))
         self._handles.append(lv.declare_token(k.alive_guidance(self.shard)))
         self._started = True
-        log.info("guidance shard %r started: UAVs %s, %.1f Hz, publishing %s under %s",
-                 self.shard, self.spec, 1.0 / self.period, self.publish, k.prefix)
+        log.info("guidance shard %r started: UAVs %s, %.1f Hz, publishing %s%s under %s",
+                 self.shard, self.spec, 1.0 / self.period, self.publish,
+                 f" ({self.batch_encoding} batches)" if self._batch_pub is not None else "", k.prefix)
 
     def close(self) -> None:
         """Undeclare everything this daemon declared (the session stays open)."""
@@ -439,9 +447,9 @@ class GuidanceDaemon:
                     self.session.put(self.keys.setpoint(uav), sp, encoding=wire.encoding_of(wire.Setpoint),
                                      congestion_control=zenoh.CongestionControl.BLOCK)
         if self._batch_pub is not None:
-            # the bytes of wire.encode(SetpointBatch(...)), with its checks done in numpy
+            # the bytes of wire.encode(SetpointBatch(...)) (or its binary form), with its checks done in numpy
             self._batch_pub.put(wire.encode_setpoint_batch(r.t, r.ids, r.setpoints[:, 0], r.setpoints[:, 1],
-                                                           r.branch, r.input_age_s, r.slot))
+                                                           r.branch, r.input_age_s, r.slot, form=self.batch_encoding))
         self.setpoints_published += r.ids.shape[0]
         if self._inputs_pub is not None and r.ids.shape[0]:
             self._inputs_pub.put(wire.encode(self.tick_inputs(r)))

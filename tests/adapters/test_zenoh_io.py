@@ -146,3 +146,50 @@ def test_a_batch_slot_column_is_validated_and_an_old_batch_without_one_still_for
         assert (io.setpoints[1].vx, io.setpoints[2].vx, io.received) == (0.3, 0.4, 4) and io.drops["schema"] == 3
     finally:
         io.close()
+
+
+def test_a_binary_setpoint_batch_forwards_as_the_json_one_and_a_malformed_one_is_dropped_by_reason(session_factory):
+    """setpoints/{shard} in the binary form (msgpack, issue 11), on the same key as JSON: taken alike, its
+    absurd rows dropped alike; a malformed binary batch dropped whole and counted under the JSON form's reason."""
+    io = ZenohIO(session_factory(), PREFIX, [1, 2], max_speed_mps=10.0)
+    pub = session_factory()
+    k = Keys(PREFIX)
+    enc = wire.encoding_of(wire.SetpointBatch, "msgpack")
+
+    def binary(t: float, speeds: list[float], branches: list[int], **change) -> bytes:
+        raw = wire.encode_setpoint_batch(t, np.array([1, 2, 3]), np.array(speeds), np.zeros(3), np.array(branches),
+                                         np.zeros(3), form="msgpack")
+        if not change:
+            return raw
+        m = msgspec.msgpack.decode(raw)
+        m.update(change)
+        return msgspec.msgpack.encode(m)
+
+    try:
+        time.sleep(0.3)
+        t = time.time()
+        pub.put(k.setpoint_batch("shard0"), binary(t, [0.1, 0.2, 0.3], [0, 1, 2]), encoding=enc)
+        assert wait_until(lambda: 1 in io.setpoints and 2 in io.setpoints, 3.0, 0.01), io.drops
+        assert [(io.setpoints[i].vx, io.setpoints[i].branch, io.setpoints[i].t) for i in (1, 2)] == \
+            [(0.1, "tracking", t), (0.2, "repelling", t)] and 3 not in io.setpoints
+        # JSON next, on the same key: whichever arrives
+        t2 = time.time()
+        pub.put(k.setpoint_batch("shard0"), wire.encode_setpoint_batch(
+            t2, np.array([1, 2]), np.array([0.5, 0.6]), np.zeros(2), np.array([0, 0]), np.zeros(2)))
+        assert wait_until(lambda: io.setpoints[2].t == t2, 3.0, 0.01), io.drops
+        assert io.setpoints[1].vx == 0.5 and io.received == 4
+        bad = {"schema": binary(t, [0.1, 0.2, 0.3], [0, 1, 2], branch=b"\0" * 20),
+               "non_finite": binary(t, [0.1, 0.2, 0.3], [0, 1, 2], vy=np.array([0.0, np.nan, 0.0]).tobytes()),
+               "magnitude": binary(t, [0.1, 0.2, 0.3], [0, 1, 2], vx=np.array([0.0, 2e3, 0.0]).tobytes()),
+               "version": binary(t, [0.1, 0.2, 0.3], [0, 1, 2], v=3),
+               "encoding": binary(t, [0.1, 0.2, 0.3], [0, 1, 2])[:-5]}
+        for raw in bad.values():
+            pub.put(k.setpoint_batch("shard0"), raw, encoding=enc)
+        assert wait_until(lambda: sum(io.drops.values()) == len(bad), 3.0, 0.01), io.drops
+        assert dict(io.drops) == {r: 1 for r in bad} and io.received == 4
+        # An absurd row (faster than 1.5 x 10 m/s, under the wire's 1000): that row only, as in JSON.
+        pub.put(k.setpoint_batch("shard0"), binary(time.time(), [0.7, 20.0, 0.0], [0, 0, 0]), encoding=enc)
+        assert wait_until(lambda: io.drops["absurd_speed"] == 1 and io.setpoints[1].vx == 0.7, 3.0, 0.01), io.drops
+        assert io.setpoints[2].vx == 0.6
+    finally:
+        io.close()
