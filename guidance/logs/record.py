@@ -19,8 +19,9 @@ from pathlib import Path
 import msgspec
 import zenoh
 
+from guidance.contracts import wire
 from guidance.contracts.keys import Keys
-from guidance.logs.runlog import RunLogWriter
+from guidance.logs.runlog import RunLogWriter, payload_type_for_key
 from guidance.runtime.signals import stop_on_signals
 from guidance.runtime.zenoh_session import add_zenoh_arguments, config_from_args, open_session
 
@@ -103,6 +104,7 @@ class Recorder:
                     self.max_backlog = backlog
                 for _ in range(backlog):
                     key, payload, encoding, rx = q.popleft()
+                    payload, encoding = self._as_logged(key, payload, encoding)
                     w.write(key, payload, rx, sender_time(payload, encoding), encoding)
                     self.written += 1
                     dirty = True
@@ -117,6 +119,19 @@ class Recorder:
         except (OSError, ValueError) as exc:  # disk full, closed file: stop and say so
             self.error = exc
             log.error("writing %s failed: %s; recording stopped", w.path, exc)
+
+    def _as_logged(self, key: str, payload: bytes, encoding: str) -> tuple[bytes, str]:
+        """A batch in the binary form (msgpack) as the JSON bytes ``wire.encode`` gives, with the JSON
+        encoding, so that a log reads the same whichever form was on the wire (Foxglove, check, summary).
+        A binary batch that fails its checks is written as received (the log wraps a non-JSON payload)."""
+        kind = payload_type_for_key(self.keys.prefix, key)
+        if kind not in (wire.StateBatch, wire.SetpointBatch) or wire.batch_form(payload) != "msgpack":
+            return payload, encoding
+        try:
+            return wire.batch_to_json(payload, kind), wire.encoding_of(kind)
+        except wire.WireError as exc:
+            log.debug("%s: binary batch kept as received (%s)", key, exc)
+            return payload, encoding
 
     def stop(self) -> int:
         """Unsubscribe, write everything received, close the log; return the sample count."""

@@ -9,10 +9,12 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
 from guidance.app import cli
+from guidance.app.foxglove_check import foxglove_problems
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.logs.record import Recorder, sender_time
@@ -180,3 +182,44 @@ def test_record_cli_rejects_bad_arguments(tmp_path: Path) -> None:
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--prefix" in p.stderr
     p = subprocess.run(cli_argv("record", "--prefix", "a/b", "--flush-s", "0"), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--flush-s" in p.stderr
+
+
+def test_binary_batches_are_logged_as_json(tmp_path: Path) -> None:
+    """A batch in the binary form (msgpack, issue 11) is written as the JSON bytes wire.encode gives, with the
+    JSON encoding, so that the log reads the same whichever form was on the wire (Foxglove's rules, check,
+    summary); a malformed binary batch is kept as received (wrapped), as any non-JSON payload."""
+    sb = wire.StateBatch(t=20.25, ids=[3, 1, 2], x=[0.5, -1.0, 2.0], y=[1.0, 0.0, -0.0], z=[-2.5] * 3,
+                         vx=[0.1, 0.2, 0.3], vy=[0.0] * 3, vz=[0.0] * 3)
+    ids, vx = np.array([1, 2, 3]), np.array([0.25, -0.5, 1 / 3])
+    sp_args = (21.5, ids, vx, -vx, np.array([0, 1, 2]), np.full(3, 0.05), np.array([4, -1, 0]))
+    sp_json = wire.encode_setpoint_batch(*sp_args)
+    bad = wire.encode_batch(sb, "msgpack")[:-4]
+    out = tmp_path / "binary.mcap"
+    with router() as ep, client(ep) as rs, client(ep) as ps:
+        rec = Recorder(rs, PREFIX, RunLogWriter(out, PREFIX, {"source": "record"}, flush_s=0.1), flush_s=0.1)
+        rec.start()
+        try:
+            pubs = {name: ps.declare_publisher(key, encoding=enc, congestion_control=BLOCK) for name, key, enc in (
+                ("states", KEYS.state_batch("bin"), wire.encoding_of(wire.StateBatch, "msgpack")),
+                ("states_json", KEYS.state_batch("json"), wire.encoding_of(wire.StateBatch)),
+                ("setpoints", KEYS.setpoint_batch("bin"), wire.encoding_of(wire.SetpointBatch, "msgpack")),
+                ("bad", KEYS.state_batch("bad"), wire.encoding_of(wire.StateBatch, "msgpack")))}
+            assert all(wait_matching(p) for p in pubs.values())
+            pubs["states"].put(wire.encode_batch(sb, "msgpack"))
+            pubs["states_json"].put(wire.encode(sb))
+            pubs["setpoints"].put(wire.encode_setpoint_batch(*sp_args, form="msgpack"))
+            pubs["bad"].put(bad)
+            wait_until(lambda: rec.written >= 4, 10, 0.01)
+        finally:
+            rec.stop()
+    by_key = {x.key: x for x in read_run_log(out).samples}
+    for key in (KEYS.state_batch("bin"), KEYS.state_batch("json")):
+        s = by_key[key]
+        assert (s.payload, s.encoding, s.publish_time_s) == (wire.encode(sb), wire.encoding_of(wire.StateBatch), 20.25)
+        assert wire.decode(s.payload, wire.StateBatch) == sb  # as check and summary read it
+    s = by_key[KEYS.setpoint_batch("bin")]
+    assert (s.payload, s.encoding, s.publish_time_s) == (sp_json, wire.encoding_of(wire.SetpointBatch), 21.5)
+    assert wire.decode(s.payload, wire.SetpointBatch).slot == [4, -1, 0]
+    s = by_key[KEYS.state_batch("bad")]
+    assert (s.payload, s.encoding) == (bad, wire.encoding_of(wire.StateBatch, "msgpack"))
+    assert foxglove_problems(out) == []
