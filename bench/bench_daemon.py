@@ -24,7 +24,10 @@ StateBatch and the daemon's SetpointBatch (``--batch-encoding``): JSON (the defa
 binary form (docs/wire-format.md); with both, each N runs once in each form, baseline and new
 path in the same run. The table's ``enc`` column and the JSON's ``batch_encoding`` say which.
 
-The payloads are encoded once; only the loop and Zenoh run in the measured window.
+The payloads are encoded once; each cycle only puts the cycle's time into their ``t`` (the
+daemon judges lateness from the stamps, ``freshness.QueueLateness``: a stamp that never moved
+made every state look ever later, then stale, and no UAV was guided), so only the loop and Zenoh
+run in the measured window.
 Output: a table, and JSON with ``--json FILE``. Not a test: figures depend on the machine.
 """
 
@@ -35,6 +38,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -68,6 +72,19 @@ def _rows(raw: bytes) -> int:
     if wire.batch_form(raw) == "msgpack":
         return len(_ids_only_bin.decode(raw).ids) // 8
     return len(_ids_only.decode(raw).ids)
+
+
+def restamper(payload: bytes, t0: float) -> Callable[[float], bytes]:
+    """A function giving ``payload`` (encoded with ``t`` = ``t0``, JSON or msgpack) with another ``t``,
+    by splicing the new stamp in: no re-encoding of the columns."""
+    if wire.batch_form(payload) == "msgpack":
+        key, enc = b"\xa1t", msgspec.msgpack.encode
+    else:
+        key, enc = b'"t":', msgspec.json.encode
+    head, sep, tail = payload.partition(key + enc(t0))
+    if not sep:
+        raise ValueError("payload: no `t` of t0 to replace")
+    return lambda t: b"".join((head, key, enc(t), tail))
 
 
 def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, tick_hz: float,
@@ -109,6 +126,8 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
                                                       z=[0.0] * n, vx=[0.0] * n, vy=[0.0] * n, vz=[0.0] * n),
                                       batch_encoding)]
     target = wire.encode(wire.Target(t=now, x=-5.0, y=-5.0, vx=0.5, vy=0.0))
+    stamped = [restamper(raw, now) for raw in payloads]
+    target_at = restamper(target, now)
     stop = threading.Event()
     published = {"states": 0, "late": 0}
 
@@ -123,9 +142,10 @@ def run_one(n: int, mode: str, seconds: float, warmup: float, state_hz: float, t
                 stop.wait(wait)
             elif wait < -period:
                 published["late"] += 1
-            for p, raw in zip(pubs, payloads):
-                p.put(raw)
-            net.put(keys.target, target)
+            t = time.time()
+            for p, at in zip(pubs, stamped):
+                p.put(at(t))
+            net.put(keys.target, target_at(t))
             published["states"] += n
             k += 1
 
@@ -213,11 +233,11 @@ def main() -> int:
                 print(json.dumps(row), flush=True)
     print()
     print(f"{'N':>6} {'mode':>5} {'enc':>7} {'CPU':>6} {'ticks':>6} {'overruns':>8} {'tick p50':>9} {'tick p99':>9} "
-          f"{'age p50':>8} {'age max':>8} {'states/s':>9} {'setpts/s':>9}")
+          f"{'age p50':>8} {'age max':>8} {'states/s':>9} {'setpts/s':>9} {'guided':>6}")
     for r in rows:
         print(f"{r['n']:>6} {r['mode']:>5} {r['batch_encoding'] or '-':>7} {100 * r['cpu_share_of_one_core']:>5.1f}% {r['ticks']:>6} {r['overruns']:>8} "
               f"{r['tick_p50_ms']:>7}ms {r['tick_p99_ms']:>7}ms {r['state_age_p50_ms']:>6}ms {r['state_age_max_ms']:>6}ms "
-              f"{r['states_published_per_s']:>9} {r['setpoints_received_per_s']:>9}")
+              f"{r['states_published_per_s']:>9} {r['setpoints_received_per_s']:>9} {r['uavs_guided']!s:>6}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
