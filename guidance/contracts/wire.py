@@ -1,7 +1,9 @@
 """The Zenoh payloads: versioned msgspec schemas, encode, and validated decode.
 
 Payloads are JSON objects put with the encoding ``application/json;swarm-guidance/<kind>/<v>``;
-units are metres, m/s and seconds in the swarm frame. The keys they travel on are in
+the batches may also travel in a binary form, msgpack with raw little-endian columns
+(``application/msgpack;swarm-guidance/<kind>/<v>``, "binary batches" below); units are metres,
+m/s and seconds in the swarm frame. The keys they travel on are in
 :mod:`guidance.contracts.keys`; the key space and payload table is in docs/architecture.md.
 Every payload's JSON Schema is published in schemas/ (:func:`schema_files`, checked by a test)
 and described, field by field, in docs/wire-format.md.
