@@ -124,8 +124,10 @@ class Recorder:
         """A batch in the binary form (msgpack) as the JSON bytes ``wire.encode`` gives, with the JSON
         encoding, so that a log reads the same whichever form was on the wire (Foxglove, check, summary).
         A binary batch that fails its checks is written as received (the log wraps a non-JSON payload)."""
+        if wire.batch_form(payload) != "msgpack":  # one byte: every JSON sample stops here
+            return payload, encoding
         kind = payload_type_for_key(self.keys.prefix, key)
-        if kind not in (wire.StateBatch, wire.SetpointBatch) or wire.batch_form(payload) != "msgpack":
+        if kind not in (wire.StateBatch, wire.SetpointBatch):
             return payload, encoding
         try:
             return wire.batch_to_json(payload, kind), wire.encoding_of(kind)

@@ -16,7 +16,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from guidance.contracts.scenario import load_scenario
+from guidance.contracts.scenario import list_scenarios, load_scenario
 from guidance.offline.analysis import (
     RunSeries,
     segment_min,
@@ -39,8 +39,7 @@ OBSTACLE_NEVER_ENGAGES = {"paper-4.2b"}
 
 
 def test_every_shipped_scenario_is_judged_here() -> None:
-    shipped = {p.stem for p in (Path(__file__).resolve().parents[3] / "configs").glob("*.toml")}
-    assert shipped == set(SCENARIOS)
+    assert set(list_scenarios()) == set(SCENARIOS)
 
 
 @functools.cache
