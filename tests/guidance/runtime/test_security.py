@@ -277,7 +277,9 @@ def test_two_routers_as_on_two_hosts(profiles) -> None:
         assert wait_until(lambda: (_put(bridge_a, f"{PREFIX}/state/1", b"state-from-a") or w.saw(b"state-from-a")),
                           20, 0.1), w.got
         seen: list[str] = []
-        rec_b.liveliness().declare_subscriber(f"{PREFIX}/alive/**", lambda s: seen.append(str(s.key_expr)))
+        # history=True: the token may reach router B before this subscriber's interest does (both race over
+        # loopback); without history such a token counts as already present and is never reported (seen in CI).
+        rec_b.liveliness().declare_subscriber(f"{PREFIX}/alive/**", lambda s: seen.append(str(s.key_expr)), history=True)
         token = bridge_a.liveliness().declare_token(f"{PREFIX}/alive/uav/1")
 
         def alive_at_b() -> set[str]:
