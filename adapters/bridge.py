@@ -30,14 +30,17 @@ class Bridge:
     """Many vehicles in one thread: a selector for their links and a fixed-rate tick."""
 
     def __init__(self, scenario, specs: list[VehicleSpec], session, *, name: str | None = None,
-                 quiet_streams: bool = False) -> None:
+                 quiet_streams: bool = False, batch_states: bool = False) -> None:
         """quiet_streams: ask pymavlink-linked vehicles to stop the streams the bridge never reads
-        (``adapters.links.pymavlink_link.QUIET_STREAMS``: LOCAL_POSITION_NED, ATTITUDE)."""
+        (``adapters.links.pymavlink_link.QUIET_STREAMS``: LOCAL_POSITION_NED, ATTITUDE).
+        batch_states: publish the states each pass of the loop received as one ``StateBatch`` on
+        ``states/{name}`` instead of one sample per UAV (large swarms)."""
         self.scenario = scenario
         self.period = 1.0 / scenario.rates.setpoint_hz
-        self.io = ZenohIO(session, scenario.prefix, [s.uav_id for s in specs],
-                          max_speed_mps=scenario.kinematics.speed_max_mps)  # absurd: 1.5 x the vehicle's limit
         self.name = name or f"pid{os.getpid()}"
+        self.io = ZenohIO(session, scenario.prefix, [s.uav_id for s in specs],
+                          max_speed_mps=scenario.kinematics.speed_max_mps,  # absurd: 1.5 x the vehicle's limit
+                          state_batch_source=f"bridge-{self.name}" if batch_states else None)
 
         def link(s: VehicleSpec) -> Link:
             kw = dict(sysid=s.sysid, signing_key=s.signing_key, telemetry_hz=scenario.rates.telemetry_hz)
@@ -93,6 +96,7 @@ class Bridge:
                         key.data.link.pump()
                         if io.fresh_pending():
                             self._forward_fresh()
+                io.flush_states()  # with batched states: what this pass received, in one sample
                 now = time.monotonic()
                 if now < next_tick:
                     continue
@@ -112,6 +116,7 @@ class Bridge:
                         if fd is not None:
                             sel.register(fd, selectors.EVENT_READ, v)
                             registered[v] = fd
+                io.flush_states()
                 elapsed = time.monotonic() - now
                 self.tick_time_max = max(self.tick_time_max, elapsed)
                 self.ticks += 1

@@ -47,6 +47,9 @@ def register(subparsers) -> None:
     p.add_argument("--quiet-streams", action="store_true",
                    help="ask each vehicle (pymavlink) to stop LOCAL_POSITION_NED and ATTITUDE, which the bridge never "
                         "reads (SET_MESSAGE_INTERVAL -1); not when another ground station shares the link")
+    p.add_argument("--publish-states", choices=["keys", "batch"], default="keys",
+                   help="states on state/{id}, one sample per UAV (default), or as one StateBatch per pass of the "
+                        "loop on states/bridge-pid{PID} (large swarms: a fraction of the samples to route and decode)")
     add_signing_key_arguments(p, "sign everything sent, accept only validly signed input, over the scenario's "
                                  "[vehicles] signing_key (pymavlink back end; MAVSDK cannot sign)")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds (as on SIGTERM)")
@@ -80,5 +83,6 @@ def run(args: argparse.Namespace) -> int:
     log.info("bridging %d vehicles under %s: %s", len(specs), sc.prefix,
              ", ".join(f"{s.uav_id}={s.url}({s.backend})" for s in specs))
     with stop_on_signals(log) as stop, open_session(config_from_args(args, sc)) as session:
-        bridge = Bridge(sc, specs, session, quiet_streams=args.quiet_streams)
+        bridge = Bridge(sc, specs, session, quiet_streams=args.quiet_streams,
+                        batch_states=args.publish_states == "batch")
         return bridge.run(stop, duration_s=args.duration)

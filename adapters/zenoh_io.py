@@ -75,8 +75,10 @@ class ZenohIO:
     """One session's publishers and subscribers for the UAVs this bridge serves."""
 
     def __init__(self, session: zenoh.Session, prefix: str, ids: list[int],
-                 max_speed_mps: float = wire.MAX_SPEED_MPS) -> None:
-        """max_speed_mps: the vehicle's limit (m/s, horizontal); setpoints over ``SPEED_MARGIN`` times it are absurd."""
+                 max_speed_mps: float = wire.MAX_SPEED_MPS, state_batch_source: str | None = None) -> None:
+        """max_speed_mps: the vehicle's limit (m/s, horizontal); setpoints over ``SPEED_MARGIN`` times it are absurd.
+        state_batch_source: publish states as ``StateBatch``es on ``states/{source}`` (:meth:`flush_states`)
+        instead of one ``UavState`` per UAV on ``state/{id}``."""
         self.session = session
         self.max_speed_mps = max_speed_mps
         self._logged: set[tuple[str, str]] = set()  # (reason, key) of each absurd setpoint logged
@@ -96,7 +98,14 @@ class ZenohIO:
         self._wake_w.setblocking(False)
         state_enc = zenoh.Encoding(wire.encoding_of(wire.UavState))
         status_enc = zenoh.Encoding(wire.encoding_of(wire.VehicleStatus))
-        self._state_pub = {i: session.declare_publisher(self.keys.state(i), encoding=state_enc) for i in ids}
+        self._state_pub = {}
+        self._batch_pub = None
+        self._batched: dict[int, wire.UavState] = {}
+        if state_batch_source is None:
+            self._state_pub = {i: session.declare_publisher(self.keys.state(i), encoding=state_enc) for i in ids}
+        else:
+            self._batch_pub = session.declare_publisher(self.keys.state_batch(state_batch_source),
+                                                        encoding=zenoh.Encoding(wire.encoding_of(wire.StateBatch)))
         self._status_pub = {
             i: session.declare_publisher(self.keys.status(i), encoding=status_enc,
                                          congestion_control=zenoh.CongestionControl.BLOCK)
@@ -219,7 +228,28 @@ class ZenohIO:
 
     # ------------------------------------------------------------------ out (the bridge's thread)
     def publish_state(self, state: wire.UavState) -> None:
-        self._state_pub[state.id].put(wire.encode(state))
+        """Publish one UAV's state now, or, with batched states, hold it for :meth:`flush_states`."""
+        if self._batch_pub is None:
+            self._state_pub[state.id].put(wire.encode(state))
+        else:
+            self._batched[state.id] = state  # a newer one of the same UAV replaces it
+
+    def flush_states(self) -> int:
+        """With batched states: publish the held ones as one ``StateBatch`` and return how many it had.
+
+        The batch carries only the UAVs that reported since the last flush (a receiver keeps the
+        other rows); its ``t`` is the oldest of their stamps, so no state is judged younger than it is.
+        """
+        held = self._batched
+        if not held:
+            return 0
+        self._batched = {}
+        states = list(held.values())
+        self._batch_pub.put(wire.encode(wire.StateBatch(
+            t=min(s.t for s in states), ids=[s.id for s in states],
+            x=[s.x for s in states], y=[s.y for s in states], z=[s.z for s in states],
+            vx=[s.vx for s in states], vy=[s.vy for s in states], vz=[s.vz for s in states])))
+        return len(states)
 
     def publish_status(self, status: wire.VehicleStatus) -> None:
         self._status_pub[status.id].put(wire.encode(status))
@@ -242,7 +272,8 @@ class ZenohIO:
             self.drop_alive(uid)
         for s in self._subs:
             s.undeclare()
-        for p in list(self._state_pub.values()) + list(self._status_pub.values()):
+        pubs = [*self._state_pub.values(), *self._status_pub.values(), *([self._batch_pub] if self._batch_pub else [])]
+        for p in pubs:
             p.undeclare()
         self._subs = []
         self._wake_w.close()

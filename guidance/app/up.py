@@ -51,6 +51,10 @@ log = logging.getLogger("guidance.up")
 # Exit codes
 PASSED, FAILED_CRITERIA, PART_FAILED, INTERRUPTED = 0, 1, 3, 130
 VEHICLE_SOURCES = ("sitl", "external", *REAL_KINDS)
+# From this many vehicles the daemon publishes one SetpointBatch per tick and the bridge its states as
+# StateBatches, instead of one sample per UAV each: at 200 UAVs that is 8,000 samples a second fewer to
+# route, decode and record, which a 2-core machine cannot do while it also flies the swarm.
+BATCH_FROM = 100
 
 
 def default_bringup_timeout(sc: Scenario) -> float:
@@ -84,6 +88,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sitl-defaults", metavar="PATH",
                    help="ArduCopter parameter defaults (default: Tools/autotest/default_params/copter.parm of the "
                         "binary's ArduPilot tree)")
+    p.add_argument("--publish", choices=["auto", "keys", "batch"], default="auto",
+                   help="the daemon's setpoints and the bridge's states: one sample per UAV (keys), one batch per "
+                        f"tick or loop pass (batch), or auto (default): batch from {BATCH_FROM} vehicles up")
     p.add_argument("--no-status", action="store_true", help="no live status view (log lines instead)")
     p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
                    help="also serve the run live to Foxglove on ws://127.0.0.1:PORT (default 8765; "
@@ -159,7 +166,7 @@ class LocalStack:
                  speed_up: float | None = None, record: bool = True, vehicles: str = "sitl",
                  sitl_bin: str | None = None, sitl_defaults: str | None = None,
                  sitl_tcp_base: int | None = None, gcs_port: int | None = None,
-                 signing_key: str | None = None, secure: bool | None = None) -> None:
+                 signing_key: str | None = None, secure: bool | None = None, publish: str = "auto") -> None:
         if vehicles not in VEHICLE_SOURCES:
             raise ScenarioError(f"--vehicles {vehicles}: expected one of {', '.join(VEHICLE_SOURCES)}")
         if vehicles in REAL_KINDS and not sitl_bin:
@@ -207,10 +214,17 @@ class LocalStack:
         for n in ("sitl", "bridge"):
             envs[n][SIGNING_ENV] = signing_key or ""
         z = {n: [*self._identity_args(n), *zenoh_args] for n in self.ORDER}
+        daemon_args = []
+        if publish not in ("auto", "keys", "batch"):
+            raise ScenarioError(f"--publish {publish}: expected auto, keys or batch")
+        self.batched = publish == "batch" or (publish == "auto" and sc.count >= BATCH_FROM)
+        if self.batched:
+            daemon_args += ["--publish", "batch"]
+            bridge_args += ["--publish-states", "batch"]
         argv = {
             "record": cli_argv("-q", "record", scenario_arg, "--out", str(self.run_log), *z["record"]),
             "sitl": cli_argv("sitl", scenario_arg, *count, *sitl_args, *z["sitl"]),
-            "daemon": cli_argv("daemon", scenario_arg, *count, *z["daemon"]),
+            "daemon": cli_argv("daemon", scenario_arg, *count, *daemon_args, *z["daemon"]),
             "bridge": cli_argv("bridge", scenario_arg, *count, *bridge_args, *z["bridge"]),
         }
         names = [n for n in self.ORDER if record or n != "record"]
@@ -280,6 +294,7 @@ class LocalStack:
         prefix, v, n = self.sc.prefix, self.view, self.sc.count
         self._subs.append(ViewFeed(self.session, [
             (f"{prefix}/status/*", v.on_status, 16 * n + 256), (f"{prefix}/state/*", v.on_state, 4 * n + 256),
+            (f"{prefix}/states/*", v.on_state_batch, 256),
             (f"{prefix}/target", v.on_target, 64), (f"{prefix}/obstacle/*", v.on_obstacle, 256),
             (f"{prefix}/world", v.on_world, 64), (f"{prefix}/metrics/**", v.on_metrics, 1024)]))
 
@@ -301,7 +316,8 @@ class LocalStack:
         old = self.parts[name]
         if old.returncode is None:
             raise RuntimeError(f"{name} is still running")
-        part = ChildProcess(old.argv, old.log_path.with_name(f"{name}-restart{old.log_path.suffix}"), name=name)
+        part = ChildProcess(old.argv, old.log_path.with_name(f"{name}-restart{old.log_path.suffix}"), name=name,
+                            env=old.env)
         self.parts[name] = part
         part.start(log)
 
@@ -367,7 +383,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                             "the key as the scenario's vehicles.signing_key)")
     stack = LocalStack(sc, Path(args.out or _new_run_dir(sc.name)), args.autopilot, args.backend, args.speed_up,
                        vehicles=args.vehicles, sitl_bin=args.sitl_bin, sitl_defaults=args.sitl_defaults,
-                       gcs_port=args.gcs_port, signing_key=key_hex, secure=args.secure or None)
+                       gcs_port=args.gcs_port, signing_key=key_hex, secure=args.secure or None, publish=args.publish)
     failure: str | None = None
     interrupted_st: float | None = None
     live = _status_live(args)

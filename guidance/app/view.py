@@ -60,6 +60,13 @@ class LiveView:
             return
         self.states[m.id] = (m.x, m.y)
 
+    def on_state_batch(self, s: zenoh.Sample) -> None:
+        try:
+            b = wire.decode_state_batch(s.payload.to_bytes())
+        except wire.WireError:
+            return
+        self.states.update(zip(b.ids.tolist(), zip(b.x.tolist(), b.y.tolist())))
+
     def on_target(self, s: zenoh.Sample) -> None:
         m = _decoded(s, wire.Target)
         if m is None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -26,6 +26,7 @@ log = logging.getLogger("guidance.ingest")
 
 KIND_STATE = "state"
 KIND_BATCH = "states"
+MAX_PENDING_BATCHES = 256  # state batches kept between two ticks (at 20 Hz, far more than a bridge sends)
 KIND_TARGET = "target"
 KIND_OBSTACLE = "obstacle"
 
@@ -160,6 +161,7 @@ class Inputs:
         self.late = 0  # samples more than LATE_COUNT_S late
         self.late_max_s = 0.0
         self._pending: dict[tuple[str, str], tuple[bytes, float]] = {}
+        self._pending_batches: deque[tuple[str, bytes, float]] = deque(maxlen=MAX_PENDING_BATCHES)
         self._lock = threading.Lock()
         self._batch_slots: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._logged_keys: set[str] = set()
@@ -170,13 +172,23 @@ class Inputs:
     # The lock is held for a dict store only; it keeps the tick's swap in drain() from
     # racing a store into the dict being decoded.
     def _store(self, kind: str, sample: object) -> None:
-        rx = self.clock()
-        key = (kind, str(sample.key_expr))  # type: ignore[attr-defined]
-        raw = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        self._put(kind, str(sample.key_expr), sample.payload.to_bytes(), self.clock())  # type: ignore[attr-defined]
+
+    def _put(self, kind: str, key: str, raw: bytes, rx: float) -> None:
+        if kind == KIND_BATCH:
+            # Every batch is kept until the tick, in arrival order: a source may send part of its UAVs
+            # in each (the bridge's batched states), so a later batch does not replace an earlier one.
+            with self._lock:
+                if len(self._pending_batches) == MAX_PENDING_BATCHES:
+                    self.superseded += 1  # the oldest goes (a stalled tick must not grow this without bound)
+                self._pending_batches.append((key, raw, rx))
+                self.received[kind] += 1
+            return
+        k = (kind, key)
         with self._lock:
-            if key in self._pending:
+            if k in self._pending:
                 self.superseded += 1
-            self._pending[key] = (raw, rx)
+            self._pending[k] = (raw, rx)
             self.received[kind] += 1
 
     def on_state(self, sample: object) -> None:
@@ -193,19 +205,15 @@ class Inputs:
 
     def offer(self, kind: str, key: str, payload: bytes, rx: float | None = None) -> None:
         """Store a raw sample as a callback would (for replay and in-process feeding)."""
-        k = (kind, key)
-        rx = self.clock() if rx is None else rx
-        with self._lock:
-            if k in self._pending:
-                self.superseded += 1
-            self._pending[k] = (bytes(payload), rx)
-            self.received[kind] += 1
+        self._put(kind, key, bytes(payload), self.clock() if rx is None else rx)
 
     # ------------------------------------------------------------------ the tick's side
     def drain(self) -> int:
         """Decode every pending sample and keep the valid ones; return how many were valid."""
         with self._lock:
             pending, self._pending = self._pending, {}
+            batches = list(self._pending_batches)
+            self._pending_batches.clear()
         valid = 0
         # Single states are gathered and stored in one vectorised update; a row only
         # replaces one received earlier, so the order of keys here does not matter.
@@ -218,7 +226,9 @@ class Inputs:
         state_keys: list[str] = []
         state_raws: list[bytes] = []
         state_rxs: list[float] = []
-        for (kind, key), (raw, rx) in pending.items():
+        items = [((KIND_BATCH, key), (raw, rx)) for key, raw, rx in batches]  # in arrival order
+        items += pending.items()
+        for (kind, key), (raw, rx) in items:
             try:
                 if kind == KIND_STATE:  # decoded below, all at once (wire.decode_states: the checks in numpy)
                     state_keys.append(key)

@@ -1,8 +1,12 @@
 """``swarm-guidance record``: every Zenoh sample under a prefix, into an MCAP run log.
 
-The Zenoh callback only stamps and queues a sample (a slow callback stalls the session);
-a writer thread writes and flushes every ``flush_s``, and a signal drains the queue and
-closes the log with its index. What is recorded is in docs/run-log.md.
+Samples queue in a Zenoh FIFO channel, in Rust, without Python's GIL: a callback that had to
+take the GIL for each sample ran at the pace the busy writer thread let it, and Zenoh then
+held back the router, and with congestion control BLOCK the parts' own puts, behind it. The
+writer thread drains the channel, writes and flushes every ``flush_s``; a signal drains what
+is left and closes the log with its index. A sample's receive time is its Zenoh timestamp
+(the router stamps every sample it routes), so a recorder that falls behind still logs when
+each sample passed the router. What is recorded is in docs/run-log.md.
 """
 
 from __future__ import annotations
@@ -33,6 +37,10 @@ LIVELINESS_PUT = "zenoh/liveliness;put"
 LIVELINESS_DELETE = "zenoh/liveliness;delete"
 
 
+CHANNEL_SAMPLES = 4_000_000  # the channel's bound (it grows as it fills): minutes of a 200-UAV run
+PASS_SAMPLES = 20_000  # per pass of the writer, so a long backlog is flushed as it goes
+
+
 class _Stamp(msgspec.Struct):
     """Only the sender's time of a payload; every other field is ignored."""
 
@@ -58,17 +66,21 @@ class Recorder:
 
     session: open Zenoh session (the caller closes it, after :meth:`stop`).
     writer:  the run log; :meth:`stop` closes it.
-    clock:   receive-time clock (Unix s).
+
+    clock:   receive-time clock (Unix s), for samples without a Zenoh timestamp (no router on
+             their path) and for liveliness tokens; with ``router_time`` False, for every sample.
     """
 
     def __init__(self, session: zenoh.Session, prefix: str, writer: RunLogWriter, flush_s: float = 1.0,
-                 clock=time.time) -> None:  # noqa: ANN001
+                 clock=time.time, router_time: bool = True) -> None:  # noqa: ANN001
         self.keys = Keys(prefix)
         self.session = session
         self.writer = writer
         self.flush_s = flush_s
         self.clock = clock
-        self._queue: collections.deque[tuple[str, bytes, str, float]] = collections.deque()
+        self.router_time = router_time
+        self._queue: collections.deque[tuple[str, bytes, str, float]] = collections.deque()  # liveliness tokens
+        self._samples = None  # the FIFO channel's receiving end, once started
         self._handles: list[object] = []
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._drain_loop, name="record-writer", daemon=True)
@@ -77,18 +89,23 @@ class Recorder:
         self.max_backlog = 0
         self.error: BaseException | None = None
 
-    # Runs on the Zenoh receive thread: one clock read and one append, nothing else.
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.append((str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), self.clock()))
+    def _received(self, sample: zenoh.Sample) -> tuple[str, bytes, str, float]:
+        """(key, payload, encoding, receive time in Unix s) of a sample from the channel."""
+        ts = sample.timestamp if self.router_time else None
+        rx = ts.get_time_as_ntp64().as_secs_f64() if ts is not None else self.clock()  # HLC: Unix epoch
+        return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), rx
 
+    # Liveliness tokens are few: a callback on the Zenoh thread, one clock read and one append.
     def _on_token(self, sample: zenoh.Sample) -> None:
         kind = LIVELINESS_PUT if sample.kind == zenoh.SampleKind.PUT else LIVELINESS_DELETE
         self._queue.append((str(sample.key_expr), b"", kind, self.clock()))
 
     def start(self) -> None:
         """Start the writer thread, then subscribe (so nothing waits on a missing writer)."""
+        sub = self.session.declare_subscriber(self.keys.everything, zenoh.handlers.FifoChannel(CHANNEL_SAMPLES))
+        self._samples = sub.handler  # still readable after undeclare: stop() drains what it holds
         self._thread.start()
-        self._handles.append(self.session.declare_subscriber(self.keys.everything, self._on_sample))
+        self._handles.append(sub)
         self._handles.append(self.session.liveliness().declare_subscriber(
             f"{self.keys.prefix}/alive/**", self._on_token, history=True))
 
@@ -99,11 +116,11 @@ class Recorder:
         try:
             while True:
                 finishing = self._done.is_set()
-                backlog = len(q)
-                if backlog > self.max_backlog:
-                    self.max_backlog = backlog
-                for _ in range(backlog):
-                    key, payload, encoding, rx = q.popleft()
+                batch = [q.popleft() for _ in range(len(q))]
+                self._take_samples(batch)
+                if len(batch) > self.max_backlog:
+                    self.max_backlog = len(batch)
+                for key, payload, encoding, rx in batch:
                     payload, encoding = self._as_logged(key, payload, encoding)
                     w.write(key, payload, rx, sender_time(payload, encoding), encoding)
                     self.written += 1
@@ -112,13 +129,25 @@ class Recorder:
                 if dirty and now - last_flush >= self.flush_s:
                     w.flush()
                     last_flush, dirty = now, False
-                if finishing and not q:
+                if finishing and not batch and not q:  # stop() undeclared first: nothing more can come
                     return
-                if not q:
+                if not batch:
                     self._done.wait(min(0.02, self.flush_s / 4 if self.flush_s > 0 else 0.02))
         except (OSError, ValueError) as exc:  # disk full, closed file: stop and say so
             self.error = exc
             log.error("writing %s failed: %s; recording stopped", w.path, exc)
+
+    def _take_samples(self, batch: list) -> None:
+        """Append up to PASS_SAMPLES samples from the channel to ``batch``."""
+        h = self._samples
+        for _ in range(PASS_SAMPLES):
+            try:
+                sample = h.try_recv()
+            except zenoh.ZError:  # undeclared (stop) and drained
+                return
+            if sample is None:
+                return
+            batch.append(self._received(sample))
 
     def _as_logged(self, key: str, payload: bytes, encoding: str) -> tuple[bytes, str]:
         """A batch in the binary form (msgpack) as the JSON bytes ``wire.encode`` gives, with the JSON

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
+from guidance.contracts import wire
 from tests.support.stack import Stack
 from tests.support.wait import wait_until
 
@@ -126,6 +127,43 @@ def test_ardupilot_flavour_under_packet_loss_and_guidance_liveliness(tmp_path, z
         assert "hold acknowledged" in st.bridge.log_text()
     finally:
         token.undeclare()
+        st.close()
+
+
+def test_batched_states_carry_every_vehicle_at_the_telemetry_rate(tmp_path, zenoh_router):
+    """``--publish-states batch``: no sample on state/{id}; StateBatches on states/bridge-pid{PID} whose rows
+    track the stand-in's truth (the tolerances above) and bring each vehicle at its telemetry rate."""
+    st = Stack(tmp_path, zenoh_router, 4, bridge_args=["--publish-states", "batch"])
+    batches: list[tuple[str, float, wire.StateColumns]] = []
+    sub = st.session.declare_subscriber(st.keys.state_batch("*"), lambda s: batches.append(
+        (str(s.key_expr), time.time(), wire.decode_state_batch(s.payload.to_bytes()))))
+    try:
+        st.publishing.set()
+        assert st.wait_phase("flying", 40), st.describe()
+        v = {uid: (0.4, -0.2 * k) for k, uid in enumerate(st.ids)}
+        st.cmd.update(v)
+        time.sleep(1.0)
+        n0 = len(batches)
+        time.sleep(2.0)
+        window = batches[n0:]
+        assert window and {key for key, _, _ in window} == {st.keys.state_batch(f"bridge-pid{st.bridge.pid}")}
+        rows = {uid: 0 for uid in st.ids}
+        for _, rx, b in window:
+            assert len(set(b.ids.tolist())) == len(b.ids) and rx - b.t < 0.5
+            for uid in b.ids.tolist():
+                rows[uid] += 1
+        hz = st.sc.rates.telemetry_hz
+        assert all(0.8 * hz * 2.0 <= n <= 1.2 * hz * 2.0 + 1 for n in rows.values()), (rows, hz)
+        _, rx, b = batches[-1]
+        for k, uid in enumerate(b.ids.tolist()):
+            truth = st.truth_pos(uid)
+            age = time.time() - b.t
+            got = np.array([b.x[k], b.y[k], b.z[k]])
+            assert np.linalg.norm(got - truth) < 0.3 + np.linalg.norm(v[uid]) * age, (uid, got, truth, age)
+            assert np.linalg.norm(np.array([b.vx[k], b.vy[k]]) - np.array(v[uid])) < 0.15, (uid, b)
+        assert st.states == {}  # nothing on the per-UAV keys
+    finally:
+        sub.undeclare()
         st.close()
 
 

@@ -193,3 +193,38 @@ def test_a_binary_setpoint_batch_forwards_as_the_json_one_and_a_malformed_one_is
         assert io.setpoints[2].vx == 0.6
     finally:
         io.close()
+
+
+def test_batched_states_go_out_as_one_state_batch_per_flush(session_factory):
+    """``state_batch_source``: nothing on state/{id}; each flush puts the UAVs held since the last one (the
+    newest state of each) as one StateBatch on states/{source}, stamped with the oldest state's t."""
+    io = ZenohIO(session_factory(), PREFIX, [4, 5, 6], state_batch_source="bridge-a")
+    obs = session_factory()
+    k = Keys(PREFIX)
+    singles: list = []
+    batches: list[tuple[str, str, wire.StateColumns]] = []
+    subs = [obs.declare_subscriber(k.state("*"), singles.append),
+            obs.declare_subscriber(k.state_batch("*"), lambda s: batches.append(
+                (str(s.key_expr), str(s.encoding), wire.decode_state_batch(s.payload.to_bytes()))))]
+    try:
+        time.sleep(0.3)
+        t0 = time.time()
+        io.publish_state(wire.UavState(t=t0, id=5, x=1.0, y=2.0, vx=0.1, vy=0.2))
+        io.publish_state(wire.UavState(t=t0 + 0.01, id=4, x=3.0, y=4.0, vx=0.0, vy=0.0))
+        io.publish_state(wire.UavState(t=t0 + 0.02, id=5, x=1.5, y=2.5, vx=0.3, vy=0.4))  # replaces the first
+        assert io.flush_states() == 2
+        assert io.flush_states() == 0  # nothing held: nothing sent
+        io.publish_state(wire.UavState(t=t0 + 0.05, id=6, x=9.0, y=9.0, vx=0.0, vy=0.0))
+        assert io.flush_states() == 1
+        assert wait_until(lambda: len(batches) == 2, 3.0, 0.01)
+        time.sleep(0.2)
+        key, enc, b = batches[0]
+        assert key == k.state_batch("bridge-a") and enc == wire.encoding_of(wire.StateBatch)
+        assert b.ids.tolist() == [5, 4] and b.t == t0 + 0.01
+        assert b.x.tolist() == [1.5, 3.0] and b.vy.tolist() == [0.4, 0.0]
+        assert batches[1][2].ids.tolist() == [6] and batches[1][2].t == t0 + 0.05
+        assert len(batches) == 2 and singles == []
+    finally:
+        for s in subs:
+            s.undeclare()
+        io.close()

@@ -10,8 +10,11 @@ import sys
 import time
 from pathlib import Path
 
-from guidance.app.up import LocalStack
+import pytest
+
+from guidance.app.up import BATCH_FROM, LocalStack
 from guidance.contracts.scenario import load_scenario
+from guidance.logs.runlog import read_run_log
 from tests.support.wait import wait_until
 
 
@@ -23,16 +26,19 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _up(scenario: str, out: Path, timeout: float = 240) -> tuple[subprocess.CompletedProcess, dict, list[int]]:
+def _up(scenario: str, out: Path, timeout: float = 240, *extra: str) -> tuple[subprocess.CompletedProcess, dict, list[int]]:
     proc = subprocess.run([sys.executable, "-m", "guidance", "up", scenario, "--json", "--out", str(out),
-                           "--no-status"], capture_output=True, text=True, timeout=timeout)
+                           "--no-status", *extra], capture_output=True, text=True, timeout=timeout)
     pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", proc.stderr)]
     summary = json.loads(proc.stdout) if proc.stdout.strip() else {}
     return proc, summary, pids
 
 
-def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path) -> None:
-    proc, s, pids = _up("paper-4.2a", tmp_path / "run")
+@pytest.mark.parametrize("publish", ["keys", "batch"])
+def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path, publish: str) -> None:
+    """Per-UAV keys (the default below 100 vehicles) and batches (``--publish batch``: the daemon's
+    SetpointBatch, the bridge's StateBatches) fly the same run, and its log checks exactly."""
+    proc, s, pids = _up("paper-4.2a", tmp_path / "run", 240, "--publish", publish)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert s["passed"] is True and s["failure"] is None
     assert s["min_separation_m"] > 0 and s["min_clearance_m"] > 0  # no collision, never inside the obstacle
@@ -52,6 +58,12 @@ def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path) -> None:
     c = json.loads(chk.stdout)
     assert chk.returncode == 0 and c["agrees"] and c["differences"] == 0, c
     assert c["max_diff_mps"] <= 1e-9 and c["ticks"] > 100 and c["exact_ticks"] == c["ticks"], c
+    # What went on the wire is what was asked for: per-UAV keys or batches, not both.
+    keys = {x.key.split("/")[2] for x in read_run_log(tmp_path / "run" / "run.mcap").samples}
+    if publish == "batch":
+        assert {"states", "setpoints"} <= keys and not keys & {"state", "setpoint"}, keys
+    else:
+        assert {"state", "setpoint"} <= keys and not keys & {"states", "setpoints"}, keys
 
 
 def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
@@ -130,3 +142,18 @@ def test_the_bridge_quiets_the_stand_ins_unread_streams_unless_a_ground_station_
     assert "--quiet-streams" not in LocalStack(sc, tmp_path / "b", gcs_port=14550).parts["bridge"].argv
     assert "--quiet-streams" not in LocalStack(sc, tmp_path / "c", backend="mavsdk").parts["bridge"].argv
     assert "--quiet-streams" not in LocalStack(sc, tmp_path / "d", vehicles="external").parts["bridge"].argv
+
+
+def test_up_batches_setpoints_and_states_from_100_vehicles_unless_told(tmp_path: Path) -> None:
+    def flags(sc, name: str, **kw) -> tuple[bool, bool]:
+        st = LocalStack(sc, tmp_path / name, **kw)
+        return ("--publish" in st.parts["daemon"].argv, "--publish-states" in st.parts["bridge"].argv)
+
+    small, big = load_scenario("paper-4.2a"), load_scenario("swarm-20", count=BATCH_FROM)
+    assert flags(small, "a") == (False, False)
+    assert flags(load_scenario("swarm-20", count=BATCH_FROM - 1), "b") == (False, False)
+    assert flags(big, "c") == (True, True)
+    assert flags(big, "d", publish="keys") == (False, False)
+    assert flags(small, "e", publish="batch") == (True, True)
+    daemon = LocalStack(big, tmp_path / "f").parts["daemon"].argv
+    assert daemon[daemon.index("--publish") + 1] == "batch"

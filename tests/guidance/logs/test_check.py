@@ -239,7 +239,7 @@ def _fly_live(out: Path, seconds: float = 2.4) -> None:
     with router() as ep, client(ep) as rec_s, client(ep) as d_s, client(ep) as w_s:
         writer = _WatchedLog(out, sc.prefix, {"source": "record", "scenario": sc.name, "scenario_path": sc.path,
                                               "scenario_toml": Path(sc.path).read_text()}, flush_s=0.5)
-        rec = Recorder(rec_s, sc.prefix, writer, clock=lambda: time.time() + SKEW_S)
+        rec = Recorder(rec_s, sc.prefix, writer, clock=lambda: time.time() + SKEW_S, router_time=False)
         rec.start()
         daemon = GuidanceDaemon(sc, d_s, claim_timeout_s=0.2, metrics_period_s=10.0)
         daemon.start()

@@ -114,6 +114,38 @@ def test_recorder_writes_sender_time_liveliness_and_every_key(tmp_path: Path) ->
     assert [x.encoding for x in by_key[KEYS.alive_uav(3)]] == ["zenoh/liveliness;put", "zenoh/liveliness;delete"]
 
 
+@pytest.mark.parametrize("router_time", [True, False])
+def test_receive_time_is_the_routers_stamp_not_the_recorders_clock(tmp_path: Path, router_time: bool) -> None:
+    """A sample's log time is when the router routed it (its Zenoh timestamp), so a recorder that
+    falls behind, or whose clock is off, still logs when each sample passed; ``router_time=False``
+    (and samples that met no router) use the recorder's clock."""
+    out = tmp_path / "rx.mcap"
+    skew = 50.0
+    with router() as ep, client(ep) as rs, client(ep) as ps:
+        rec = Recorder(rs, PREFIX, RunLogWriter(out, PREFIX, {"source": "record"}, flush_s=0.1), flush_s=0.1,
+                       clock=lambda: time.time() + skew, router_time=router_time)
+        rec.start()
+        try:
+            sp = ps.declare_publisher(KEYS.state(1), encoding=wire.encoding_of(wire.UavState), congestion_control=BLOCK)
+            assert wait_matching(sp)
+            sent = []
+            for k in range(5):
+                sent.append(time.time())
+                sp.put(wire.encode(wire.UavState(t=sent[-1], id=1, x=k, y=0, vx=0, vy=0)))
+                time.sleep(0.05)
+            assert wait_until(lambda: rec.written >= 5, 10, 0.01)
+        finally:
+            rec.stop()
+    got = [x.log_time_s for x in read_run_log(out).samples if x.key == KEYS.state(1)]
+    assert len(got) == 5
+    offsets = np.array(got) - np.array(sent)
+    if router_time:
+        assert np.all(np.abs(offsets) < 0.5), offsets
+        assert np.all(np.diff(got) > 0.03)  # each its own stamp, 50 ms apart as sent
+    else:
+        assert np.all(np.abs(offsets - skew) < 0.5), offsets
+
+
 def test_sender_time() -> None:
     assert sender_time(b'{"t": 3.5, "x": 1}', "application/json;swarm-guidance/target/1") == 3.5
     assert sender_time(b'{"t": "no"}', "application/json") is None
