@@ -57,6 +57,9 @@ def absurd(vx: float, vy: float, t: float, max_speed_mps: float, now: float) -> 
     return None
 
 
+STATE_BATCH_HOLD_S = 0.005  # batched states: the longest the first of a batch waits for the others (s)
+
+
 class SetpointIn:
     """A received planar setpoint: swarm-frame velocity (m/s) and its receipt time (monotonic s).
 
@@ -101,6 +104,7 @@ class ZenohIO:
         self._state_pub = {}
         self._batch_pub = None
         self._batched: dict[int, wire.UavState] = {}
+        self._held_since = 0.0
         if state_batch_source is None:
             self._state_pub = {i: session.declare_publisher(self.keys.state(i), encoding=state_enc) for i in ids}
         else:
@@ -232,13 +236,19 @@ class ZenohIO:
         if self._batch_pub is None:
             self._state_pub[state.id].put(wire.encode(state))
         else:
-            self._batched[state.id] = state  # a newer one of the same UAV replaces it
+            held = self._batched
+            if not held:
+                self._held_since = state.t
+            held[state.id] = state  # a newer one of the same UAV replaces it
+            if state.t - self._held_since >= STATE_BATCH_HOLD_S:  # a long pass (many vehicles) must not age them
+                self.flush_states()
 
     def flush_states(self) -> int:
         """With batched states: publish the held ones as one ``StateBatch`` and return how many it had.
 
         The batch carries only the UAVs that reported since the last flush (a receiver keeps the
         other rows); its ``t`` is the oldest of their stamps, so no state is judged younger than it is.
+        A state held ``STATE_BATCH_HOLD_S`` flushes the batch by itself, however long the pass.
         """
         held = self._batched
         if not held:

@@ -312,7 +312,7 @@ def bridge_slices(n: int, bridges: int) -> list[range]:
 
 
 def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work: Path, publish: str = "keys",
-            bridges: int = 1, quiet_streams: bool = False, secure: bool = False) -> dict:
+            bridges: int = 1, quiet_streams: bool = False, secure: bool = False, batch_states: bool = False) -> dict:
     import zenoh
 
     from guidance.contracts import wire
@@ -351,7 +351,8 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
 
     phases: dict[int, str] = {}
     metrics: dict[str, dict] = {}
-    result: dict = {"n": n, "transport": "mtls" if secure else "tcp", "publish": publish, "bridges": len(bridge_slices(n, bridges)), "quiet_streams": quiet_streams}
+    result: dict = {"n": n, "transport": "mtls" if secure else "tcp", "publish": publish, "bridges": len(bridge_slices(n, bridges)), "quiet_streams": quiet_streams,
+                    "batch_states": batch_states}
 
     def on_status(s) -> None:  # noqa: ANN001
         st = wire.decode(s.payload.to_bytes(), wire.VehicleStatus)
@@ -387,6 +388,8 @@ def run_one(n: int, seconds: float, settle: float, bringup_timeout: float, work:
                     cmd += ["--vehicle", f"{ids[i]}=udpin:{sc.vehicles.host}:{port_base + i}"]
             if quiet_streams:
                 cmd.append("--quiet-streams")
+            if batch_states:
+                cmd += ["--publish-states", "batch"]
             bridge_procs.append(start("bridge" if len(slices) == 1 else f"bridge{b}", cmd + identity("bridge") + zargs))
         end = t_bridge + bringup_timeout
         last_print = 0.0
@@ -527,6 +530,8 @@ def main() -> int:
                          "default 1")
     ap.add_argument("--quiet-streams", action="store_true",
                     help="bridges ask the stand-in to stop LOCAL_POSITION_NED and ATTITUDE (never read by the bridge)")
+    ap.add_argument("--batch-states", action="store_true",
+                    help="bridges publish their states as StateBatches (bridge --publish-states batch), not per UAV")
     ap.add_argument("--secure", action="store_true",
                     help="run each case twice, over tcp/ and over the secure profile (mutual TLS, user/password, "
                          "access control), to measure the cost of TLS")
@@ -556,7 +561,7 @@ def main() -> int:
                           f"daemon, bridge (work dir {work})", flush=True)
                     load0 = load_average()
                     r = run_one(n, args.seconds, args.settle, args.bringup_timeout, work / name, publish, args.bridges,
-                                args.quiet_streams, secure)
+                                args.quiet_streams, secure, args.batch_states)
                     r["load_average"] = {"before": load0, "after": load_average()}
                     if n in floors:
                         fl = floors[n]["latency_ms"]

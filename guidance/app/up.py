@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import re
 import sys
 import threading
@@ -40,7 +41,7 @@ from guidance.contracts.scenario import (
     load_scenario,
 )
 from guidance.runtime.ports import free_tcp_port, free_udp_base
-from guidance.runtime.processes import ChildProcess, cli_argv
+from guidance.runtime.processes import ChildProcess, cli_argv, cpu_seconds
 from guidance.runtime.signals import stop_on_signals
 from guidance.runtime.signing_key import ENV_VAR as SIGNING_ENV
 from guidance.runtime.signing_key import add_signing_key_arguments, signing_key_hex
@@ -221,6 +222,8 @@ class LocalStack:
         if self.batched:
             daemon_args += ["--publish", "batch"]
             bridge_args += ["--publish-states", "batch"]
+            log.info("%d vehicles: setpoints on setpoints/{shard} and states on states/{source}, batched, not on the "
+                     "per-UAV keys (--publish %s; --publish keys for one sample per UAV)", sc.count, publish)
         argv = {
             "record": cli_argv("-q", "record", scenario_arg, "--out", str(self.run_log), *z["record"]),
             "sitl": cli_argv("sitl", scenario_arg, *count, *sitl_args, *z["sitl"]),
@@ -386,6 +389,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                        gcs_port=args.gcs_port, signing_key=key_hex, secure=args.secure or None, publish=args.publish)
     failure: str | None = None
     interrupted_st: float | None = None
+    cpu = FlightCpu()
     live = _status_live(args)
     fox = None
     with stop_on_signals(log) as stop:
@@ -397,7 +401,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
                 fox = FoxgloveLive(stack.session, sc.prefix, GeoOrigin.from_scenario(sc), port=args.view)
                 log.info("serving the run to Foxglove on ws://127.0.0.1:%d", fox.port)
-            failure = _supervise(stack.watched(), stack.view, sc, stop, args, live)
+            failure = _supervise(stack.watched(), stack.view, sc, stop, args, live, cpu)
         finally:
             if stop.is_set():
                 interrupted_st = stack.view.world_st
@@ -419,6 +423,10 @@ def cmd_up(args: argparse.Namespace) -> int:
             log.info("no summary of the interrupted run: %s", exc)
     summary["failure"] = failure
     summary["interrupted"] = interrupted_st is not None
+    if cpu.shares:
+        summary["cpu_pct"] = cpu.shares
+        log.info("CPU over the flight, %% of one core: %s (%.0f %% in all, %d cores)",
+                 ", ".join(f"{n} {v:.0f}" for n, v in cpu.shares.items()), sum(cpu.shares.values()), os.cpu_count() or 0)
     if interrupted_st is not None:  # not a finished run: its duration is where it stopped, and it is not judged
         summary["interrupted_at_s"] = interrupted_st
         if isinstance(summary.get("duration_s"), (int, float)):
@@ -511,8 +519,43 @@ class _updating:
         self.live.stop()
 
 
+class FlightCpu:
+    """Each part's CPU over the flight (from the world's start to the scenario's end), in % of one core.
+
+    ``up`` is this process: the router, the status view and the supervisor. Where the total nears
+    100 % times the machine's cores, every part queues and what the law sees gets old (docs/up.md).
+    """
+
+    def __init__(self) -> None:
+        self._start: tuple[float, dict[str, float]] | None = None
+        self.shares: dict[str, float] = {}
+
+    def _sample(self, parts: dict[str, ChildProcess]) -> dict[str, float]:
+        out = {"up": time.process_time()}
+        for name, p in parts.items():
+            if p.pid is not None and p.returncode is None:
+                try:
+                    out[name] = cpu_seconds(p.pid)
+                except OSError:  # exited between the check and the read
+                    pass
+        return out
+
+    def begin(self, parts: dict[str, ChildProcess]) -> None:
+        if self._start is None:
+            self._start = (time.monotonic(), self._sample(parts))
+
+    def end(self, parts: dict[str, ChildProcess]) -> None:
+        if self._start is None or self.shares:
+            return
+        t0, c0 = self._start
+        wall = time.monotonic() - t0
+        c1 = self._sample(parts)
+        if wall > 0:
+            self.shares = {n: round(100.0 * (c1[n] - c0[n]) / wall, 1) for n in c1 if n in c0}
+
+
 def _supervise(parts: dict[str, ChildProcess], view: LiveView, sc: Scenario, stop: threading.Event,
-               args: argparse.Namespace, live=None) -> str | None:
+               args: argparse.Namespace, live=None, cpu: FlightCpu | None = None) -> str | None:
     """Watch the run until the scenario ends, a part dies, bring-up times out, or a signal.
 
     Returns the failure, or None. On a terminal the status is one live line (rich); the
@@ -527,6 +570,8 @@ def _supervise(parts: dict[str, ChildProcess], view: LiveView, sc: Scenario, sto
         while not stop.wait(0.25):
             view.update_extrema()
             now = time.monotonic()
+            if cpu is not None and view.world_running:
+                cpu.begin(parts)
             if live is not None:
                 live.update(_status_text(view.line(), live.console.width))
             elif now - last_line >= 5.0:
@@ -541,6 +586,8 @@ def _supervise(parts: dict[str, ChildProcess], view: LiveView, sc: Scenario, sto
                            f"(phases: {dict(Counter(view.phases.values()))})")
                 break
             if view.world_started and not view.world_running:
+                if cpu is not None:
+                    cpu.end(parts)
                 break
             if view.world_started and now - started > args.bringup_timeout + sc.run.duration_s / speed_up + 30:
                 failure = "the scenario clock did not finish in time"

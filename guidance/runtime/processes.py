@@ -17,7 +17,17 @@ from pathlib import Path
 
 from guidance.runtime.signals import stop_child
 
-__all__ = ["ChildProcess", "cli_argv", "daemon_command", "poll_until", "start_daemon"]
+__all__ = ["ChildProcess", "cli_argv", "cpu_seconds", "daemon_command", "poll_until", "start_daemon"]
+
+_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time (s) the process ``pid`` has used so far (Linux ``/proc``)."""
+    # The command name in field 2 may contain spaces or ')': split after the last ')'.
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S  # utime + stime
 
 
 def poll_until(predicate: Callable[[], object], timeout_s: float, interval_s: float = 0.05,

@@ -8,7 +8,7 @@ import msgspec
 import numpy as np
 import zenoh
 
-from adapters.zenoh_io import ZenohIO
+from adapters.zenoh_io import STATE_BATCH_HOLD_S, ZenohIO
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from tests.support.wait import wait_until
@@ -210,8 +210,8 @@ def test_batched_states_go_out_as_one_state_batch_per_flush(session_factory):
         time.sleep(0.3)
         t0 = time.time()
         io.publish_state(wire.UavState(t=t0, id=5, x=1.0, y=2.0, vx=0.1, vy=0.2))
-        io.publish_state(wire.UavState(t=t0 + 0.01, id=4, x=3.0, y=4.0, vx=0.0, vy=0.0))
-        io.publish_state(wire.UavState(t=t0 + 0.02, id=5, x=1.5, y=2.5, vx=0.3, vy=0.4))  # replaces the first
+        io.publish_state(wire.UavState(t=t0 + 0.001, id=4, x=3.0, y=4.0, vx=0.0, vy=0.0))
+        io.publish_state(wire.UavState(t=t0 + 0.002, id=5, x=1.5, y=2.5, vx=0.3, vy=0.4))  # replaces the first
         assert io.flush_states() == 2
         assert io.flush_states() == 0  # nothing held: nothing sent
         io.publish_state(wire.UavState(t=t0 + 0.05, id=6, x=9.0, y=9.0, vx=0.0, vy=0.0))
@@ -220,10 +220,17 @@ def test_batched_states_go_out_as_one_state_batch_per_flush(session_factory):
         time.sleep(0.2)
         key, enc, b = batches[0]
         assert key == k.state_batch("bridge-a") and enc == wire.encoding_of(wire.StateBatch)
-        assert b.ids.tolist() == [5, 4] and b.t == t0 + 0.01
+        assert b.ids.tolist() == [5, 4] and b.t == t0 + 0.001
         assert b.x.tolist() == [1.5, 3.0] and b.vy.tolist() == [0.4, 0.0]
         assert batches[1][2].ids.tolist() == [6] and batches[1][2].t == t0 + 0.05
-        assert len(batches) == 2 and singles == []
+        # A state that arrives STATE_BATCH_HOLD_S after the first held one sends the batch at once.
+        io.publish_state(wire.UavState(t=t0 + 1.0, id=4, x=0.0, y=0.0, vx=0.0, vy=0.0))
+        io.publish_state(wire.UavState(t=t0 + 1.0 + STATE_BATCH_HOLD_S, id=6, x=0.0, y=0.0, vx=0.0, vy=0.0))
+        assert io.flush_states() == 0
+        assert wait_until(lambda: len(batches) == 3, 3.0, 0.01)
+        assert batches[2][2].ids.tolist() == [4, 6] and batches[2][2].t == t0 + 1.0
+        time.sleep(0.2)
+        assert len(batches) == 3 and singles == []
     finally:
         for s in subs:
             s.undeclare()

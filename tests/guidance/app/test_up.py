@@ -46,6 +46,10 @@ def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path, publish:
     assert min(s["final_distance_m"]) < 0.2  # and at the end the closest is within r of it
     assert len(pids) == 4  # record, sitl, daemon, bridge
     assert not [p for p in pids if _alive(p)]
+    # Each part's CPU over the flight, % of one core: every part worked, none beyond the machine.
+    cpu = s["cpu_pct"]
+    assert set(cpu) == {"up", "record", "sitl", "daemon", "bridge"}, cpu
+    assert all(v > 0 for v in cpu.values()) and sum(cpu.values()) <= 100 * (os.cpu_count() or 1) + 5, cpu
     for name in ("run.mcap", "plot.png", "summary.json", "bridge.log", "daemon.log", "sitl.log"):
         assert (tmp_path / "run" / name).stat().st_size > 0, name
     # Every vehicle landed in the ordered stop.
