@@ -34,7 +34,7 @@ class Bridge:
         """quiet_streams: ask pymavlink-linked vehicles to stop the streams the bridge never reads
         (``adapters.links.pymavlink_link.QUIET_STREAMS``: LOCAL_POSITION_NED, ATTITUDE).
         batch_states: publish the states each pass of the loop received as one ``StateBatch`` on
-        ``states/{name}`` instead of one sample per UAV (large swarms)."""
+        ``states/bridge-{name}`` instead of one sample per UAV (large swarms)."""
         self.scenario = scenario
         self.period = 1.0 / scenario.rates.setpoint_hz
         self.name = name or f"pid{os.getpid()}"

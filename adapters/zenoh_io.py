@@ -101,15 +101,16 @@ class ZenohIO:
         self._wake_w.setblocking(False)
         state_enc = zenoh.Encoding(wire.encoding_of(wire.UavState))
         status_enc = zenoh.Encoding(wire.encoding_of(wire.VehicleStatus))
-        self._state_pub = {}
-        self._batch_pub = None
-        self._batched: dict[int, wire.UavState] = {}
-        self._held_since = 0.0
+        # One publisher per UAV, or (batched states) one for the batches and the states held for them.
         if state_batch_source is None:
             self._state_pub = {i: session.declare_publisher(self.keys.state(i), encoding=state_enc) for i in ids}
+            self._batch_pub = None
         else:
+            self._state_pub = {}
             self._batch_pub = session.declare_publisher(self.keys.state_batch(state_batch_source),
                                                         encoding=zenoh.Encoding(wire.encoding_of(wire.StateBatch)))
+        self._batched: dict[int, wire.UavState] = {}
+        self._held_since = 0.0
         self._status_pub = {
             i: session.declare_publisher(self.keys.status(i), encoding=status_enc,
                                          congestion_control=zenoh.CongestionControl.BLOCK)

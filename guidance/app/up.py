@@ -218,8 +218,7 @@ class LocalStack:
         daemon_args = []
         if publish not in ("auto", "keys", "batch"):
             raise ScenarioError(f"--publish {publish}: expected auto, keys or batch")
-        self.batched = publish == "batch" or (publish == "auto" and sc.count >= BATCH_FROM)
-        if self.batched:
+        if publish == "batch" or (publish == "auto" and sc.count >= BATCH_FROM):
             daemon_args += ["--publish", "batch"]
             bridge_args += ["--publish-states", "batch"]
             log.info("%d vehicles: setpoints on setpoints/{shard} and states on states/{source}, batched, not on the "
