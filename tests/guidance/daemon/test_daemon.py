@@ -118,13 +118,22 @@ class World:
         self.s.put(self.k.obstacle(name), wire.encode(wire.ObstacleState(t=self.stamp(), name=name, x=x, y=y, vx=vx, vy=vy, radius=radius)))
 
 
-def wait_subscribed(net: zenoh.Session, *daemons: GuidanceDaemon) -> None:
+def wait_subscribed(net: zenoh.Session, *daemons: GuidanceDaemon, out: Collector | None = None) -> None:
     """Wait (bounded) until inputs put on ``net`` reach every daemon: a put races a declaration in flight.
 
     A daemon declares its liveliness token after its subscribers, on the same link: once the
     router answers with the token it has the subscribers; then ``net`` must see them too.
+    With ``out``, also until each daemon's session sees the collector's subscribers, or the
+    setpoints of a first tick_once can be published before they are known, and lost.
     """
     for d in daemons:
+        if out is not None:
+            for key in (d.keys.setpoint("0"), d.keys.setpoint_batch("x")):
+                p = d.session.declare_publisher(key)
+                try:
+                    expect_within(lambda: p.matching_status.matching, what=f"the collector's subscriber on {key}")
+                finally:
+                    p.undeclare()
         token = d.keys.alive_guidance(d.shard)
         expect_within(lambda: any(r.ok is not None for r in net.liveliness().get(token, timeout=1.0)),
                    what=f"the router to know {token}")
@@ -167,7 +176,7 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
     world, out = World(net, keys), Collector(net, keys)
     clock = SettableClock()
     with GuidanceDaemon(sc, sessions(), clock=clock, publish="both", claim_timeout_s=0.2) as d:
-        wait_subscribed(net, d)
+        wait_subscribed(net, d, out=out)
         ids = list(range(1, 41))
         pos, vel = swarm(40)
         obstacles = np.array([[0.4, 0.1, -1.1, 0.0, 0.2], [-0.6, 0.9, 0.0, 0.3, 0.35]])
@@ -205,7 +214,7 @@ def test_shard_uses_neighbours_outside_it_and_batched_states(sessions):
     out = Collector(net, keys)
     clock = SettableClock()
     with GuidanceDaemon(sc, sessions(), uav_ids=[1, 2], clock=clock, claim_timeout_s=0.2) as d:
-        wait_subscribed(net, d)
+        wait_subscribed(net, d, out=out)
         # UAV 3 (not in the shard) is 0.1 m from UAV 2: it must push UAV 2 away.
         pos = np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.1]])
         net.put(keys.state_batch("bridge-a"), wire.encode(wire.StateBatch(
@@ -285,7 +294,7 @@ def test_stale_target_means_hold_with_a_reason(sessions):
     world, out = World(net, keys), Collector(net, keys)
     clock = SettableClock(1000.0)
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
-        wait_subscribed(net, d)
+        wait_subscribed(net, d, out=out)
         pos, vel = swarm(5, seed=3)
         world.states([1, 2, 3, 4, 5], pos, vel)
         expect_within(lambda: received(d) == 5, what="states")
@@ -337,7 +346,7 @@ def test_stale_obstacle_is_extrapolated_then_removed(sessions):
 def _one_daemon_tick(sc, sessions, net, out, clock, ids, publish_inputs) -> dict:
     """One daemon over every UAV: its first tick on the published inputs (60 states, target, obstacle), as received."""
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as one:
-        wait_subscribed(net, one)
+        wait_subscribed(net, one, out=out)
         publish_inputs()
         expect_within(lambda: received(one) == 62, what="inputs at the single daemon")
         r = one.tick_once()
@@ -364,7 +373,7 @@ def test_two_shards_give_the_same_setpoints_as_one_daemon(sessions):
     a = GuidanceDaemon(sc, sessions(), uav_ids=range(1, 31), clock=clock, claim_timeout_s=0.2)
     b = GuidanceDaemon(sc, sessions(), uav_ids=range(31, 61), shard="upper", clock=clock, claim_timeout_s=0.2)
     with a, b:
-        wait_subscribed(net, a, b)
+        wait_subscribed(net, a, b, out=out)
         publish_inputs()  # again, for the newcomers: the network keeps no history
         expect_within(lambda: received(a) == 62 and received(b) == 62, what="inputs at both shards")
         ra, rb = a.tick_once(t=5.0), b.tick_once(t=5.0)
@@ -537,7 +546,7 @@ def test_tick_inputs_can_be_turned_off(sessions):
     for publish_inputs in (False, True):
         with GuidanceDaemon(sc, sessions(), clock=SettableClock(), publish_inputs=publish_inputs,
                             claim_timeout_s=0.2) as d:
-            wait_subscribed(net, d)
+            wait_subscribed(net, d, out=out)
             World(net, keys).states([1], [[0.0, 0.0]], [[0.0, 0.0]])
             expect_within(lambda: received(d) >= 1, what="a state")
             r = d.tick_once()
@@ -563,7 +572,7 @@ def test_world_clock_held_or_over_means_hold(sessions):
         net.put(keys.world, wire.encode(wire.WorldStatus(t=time.time(), st=st, running=running, duration_s=8.0)))
 
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
-        wait_subscribed(net, d)
+        wait_subscribed(net, d, out=out)
         ids = [1, 2, 3]
         pos, vel = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]]), np.zeros((3, 2))
         world.states(ids, pos, vel)
@@ -594,7 +603,7 @@ def test_mode_slots_puts_the_same_slots_on_the_batch_as_on_the_per_uav_keys(sess
     net, clock, ids, (pos, vel) = sessions(), SettableClock(1000.0), list(range(1, 25)), swarm(24, seed=3, box=3.0)
     world, out = World(net, Keys(sc.prefix)), Collector(net, Keys(sc.prefix))
     with GuidanceDaemon(sc, sessions(), uav_ids=range(1, 21), clock=clock, publish="both", claim_timeout_s=0.2) as d:
-        wait_subscribed(net, d)
+        wait_subscribed(net, d, out=out)
         world.states(ids, pos, vel)
         world.target(1.0, -0.5, 0.2, 0.1)
         expect_within(lambda: received(d) == 25, what="states and target")
@@ -631,7 +640,7 @@ def test_slot_reassign_s_sets_how_often_the_daemon_reassigns(sessions):
         world, out = World(net, Keys(sc.prefix)), Collector(net, Keys(sc.prefix))
         slots, records = [], []
         with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
-            wait_subscribed(net, d)
+            wait_subscribed(net, d, out=out)
             world.target(0.5, 0.5, 0.0, 0.0)
             for k in range(5):  # ticks 0.25 s apart; between them the UAVs trade places (k odd: reversed)
                 before = received(d)
@@ -681,7 +690,7 @@ def test_a_swarm_mode_over_zenoh_equals_the_mode_and_shards_agree(sessions, mode
     a = GuidanceDaemon(sc, sessions(), uav_ids=range(1, 31), clock=clock, claim_timeout_s=0.2)
     b = GuidanceDaemon(sc, sessions(), uav_ids=range(31, 61), shard="upper", clock=clock, claim_timeout_s=0.2)
     with a, b:
-        wait_subscribed(net, a, b)
+        wait_subscribed(net, a, b, out=out)
         publish_inputs()
         expect_within(lambda: received(a) == 62 and received(b) == 62, what="inputs at both shards")
         a.tick_once(t=5.0)

@@ -128,7 +128,7 @@ def test_after_a_target_gap_the_daemon_holds_until_the_swarm_is_heard_again(sess
     out = Collector(net, world.k)
     pos = np.array([[0.0, 0.0], [3.0, 0.0]])
     with GuidanceDaemon(sc, sessions(), clock=clock, claim_timeout_s=0.2) as d:
-        wait_subscribed(net, d)
+        wait_subscribed(net, d, out=out)
 
         def send(t: float) -> None:
             n0 = received(d)
