@@ -311,7 +311,9 @@ class TickInputs(_Payload, kw_only=True):
                stale_s) or dropped and kept as a neighbour (age 2 stale_s), and the age used.
     target_t:  the stamp of the target sample used; None when the tick held (``reason``).
     obstacles, obstacle_t, obstacle_age_s: the obstacles in the law's row order, the stamp
-               of each sample used, and the dead-reckoning age used (0: as received).
+               of each sample used, and the dead-reckoning age used: every obstacle is carried
+               to the tick, position = x + vx * age (daemons from before carried only stale
+               ones, and recorded 0 for the others).
     slot_previous, slot_resolve: mode "slots", the assigner's state the tick started from: each
                UAV's slot at the last tick in the law's row order (-1 none), and whether the
                assignment was due to be solved again (``guidance.modes.SlotAssigner``). Empty

@@ -30,7 +30,7 @@ __all__ = [
     "resume_hold_reason",
 ]
 
-FRESH = 0  # dead-reckoned by its (short) age, q + v age
+FRESH = 0  # dead-reckoned by its (short) age, q + v age (states and obstacles alike)
 DEAD_RECKONED = 1  # stale: dead-reckoned q + v age, and counted and logged as stale
 DROPPED = 2  # left out of the computation
 
@@ -132,9 +132,9 @@ class ObstacleSelection:
 
     status: (M,) int8 FRESH / DEAD_RECKONED / DROPPED (expired).
     kept:   (M,) bool, status != DROPPED.
-    rows:   (K, 5) x, y, vx, vy, radius of the kept rows, in their order, dead-reckoned
-            where stale (m, m/s).
-    dr_age_s: (K,) the dead-reckoning age used for each kept row (s), 0 if fresh.
+    rows:   (K, 5) x, y, vx, vy, radius of the kept rows, in their order, each dead-reckoned
+            to the tick by its age (m, m/s).
+    dr_age_s: (K,) the dead-reckoning age used for each kept row (s; :func:`reckoning_age`).
     """
 
     status: np.ndarray
@@ -150,10 +150,12 @@ def select_obstacles(rows: np.ndarray, age_s: np.ndarray, stale_s: float, expiry
     status = obstacle_status(age, stale_s, expiry_s)
     kept = status != DROPPED
     out = rows[kept].copy()
-    age_k = age[kept]
-    stale = status[kept] == DEAD_RECKONED
-    out[:, 0:2] = dead_reckon(out[:, 0:2], out[:, 2:4], age_k, stale)  # from its last velocity
-    return ObstacleSelection(status, kept, out, np.where(stale, age_k, 0.0))
+    # Every kept sample is carried to the tick from its last velocity, fresh ones too, as UAV
+    # states are: as received, a sample 47 ms old at the median tick of `up swarm-200` put a
+    # 2.5 m/s obstacle 0.12 m behind where it was (docs/daemon.md).
+    dr_age = reckoning_age(age[kept])
+    out[:, 0:2] = dead_reckon(out[:, 0:2], out[:, 2:4], dr_age, np.ones(dr_age.shape, dtype=bool))
+    return ObstacleSelection(status, kept, out, dr_age)
 
 
 def target_hold_reason(age_s: float | None, target_stale_s: float) -> str:

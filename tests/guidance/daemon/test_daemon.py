@@ -190,6 +190,10 @@ def test_setpoints_over_zenoh_equal_the_law(sessions):
         # Every state is carried to the tick by its age (0.03 s here), recorded per row for check.
         assert r.law_ids.tolist() == ids and np.allclose(r.law_age_s, 0.03, atol=1e-4) and not r.law_extrapolated.any()
         q = freshness.dead_reckon(pos, vel, r.law_age_s, np.ones(len(ids), dtype=bool))
+        # and so is every obstacle (by the same 0.03 s)
+        assert np.allclose(r.obstacle_age_s, 0.03, atol=1e-4)
+        obstacles[:, 0:2] = freshness.dead_reckon(obstacles[:, 0:2], obstacles[:, 2:4], np.asarray(r.obstacle_age_s),
+                                                  np.ones(2, dtype=bool))
         expected = law.evaluate(q, np.array([-1.0, 0.2]), np.array([0.0, 1.0]), obstacles, sc.law_params)
         # Non-vacuous: both branches occur and an obstacle is within its band for someone.
         assert set(expected.branch.tolist()) == {0, 1} and expected.obstacle_active.any()
@@ -329,9 +333,9 @@ def test_stale_obstacle_is_extrapolated_then_removed(sessions):
         world.target(3.0, 0.0, 0.0, 0.0)
         world.obstacle("rock", 0.5, 0.3, -1.0, 0.25, 0.1)
         expect_within(lambda: received(d) == 4, what="inputs")
-        clock.t = 1000.3
-        np.testing.assert_array_equal(d.tick_once().obstacles, [[0.5, 0.3, -1.0, 0.25, 0.1]])
-        clock.t = 1001.0  # 1.0 s > obstacle_stale_s: dead-reckoned
+        clock.t = 1000.3  # fresh (0.3 s): carried to the tick by its age, as a UAV state is
+        np.testing.assert_allclose(d.tick_once().obstacles, [[0.2, 0.375, -1.0, 0.25, 0.1]], rtol=0, atol=1e-12)
+        clock.t = 1001.0  # 1.0 s > obstacle_stale_s: still dead-reckoned (DEAD_RECKONED)
         r = d.tick_once()
         np.testing.assert_allclose(r.obstacles, [[-0.5, 0.55, -1.0, 0.25, 0.1]], rtol=0, atol=1e-12)
         np.testing.assert_array_equal(
@@ -525,14 +529,16 @@ def test_tick_inputs_name_the_samples_each_tick_used(sessions):
         assert rec.extrapolated == [1] and rec.extrapolated_age_s == rec.state_age_s[:1]  # the stale one
         assert rec.target_t == 4011.0
         assert rec.obstacles == ["a", "b"] and rec.obstacle_t == [4002.0, 4012.5]
-        assert rec.obstacle_age_s == [1000.8 - 1000.0, 0.0]
+        # both obstacles carried to the tick by their age (rounded to 0.1 ms): a's 0.8 s (stale), b's 0.2 s
+        assert rec.obstacle_age_s == pytest.approx([0.8, 0.2], abs=1e-9)
         # The record and the samples it names give the law's inputs exactly.
         a1, a2 = rec.state_age_s[0:2]
         q = np.array([[0.0 + 1.0 * a1, 0.0 + 0.5 * a1], [2.0 + 1.0 * a2, 0.0 + 0.5 * a2]]
                      + [[0.3 * i, 1.0] for i in range(10, 15)])  # the batch is at rest
         np.testing.assert_array_equal(r.positions, q)
-        a = rec.obstacle_age_s[0]
-        np.testing.assert_array_equal(r.obstacles, [[0.5 - 1.0 * a, 0.5, -1.0, 0.0, 0.2], [0.5, -2, -1.0, 0.0, 0.2]])
+        a, b = rec.obstacle_age_s
+        np.testing.assert_array_equal(r.obstacles, [[0.5 - 1.0 * a, 0.5, -1.0, 0.0, 0.2],
+                                                    [0.5 - 1.0 * b, -2, -1.0, 0.0, 0.2]])
     sub.undeclare()
 
 

@@ -39,7 +39,9 @@ RNG.uniform(-0.3, 0.3, size=(len(IDS), 2))  # (velocities drawn once, so the res
 # tests compare the setpoints with the law on the very positions sent.
 VEL = np.zeros((len(IDS), 2))
 TARGET = {"x": 2.0, "y": -0.5, "vx": 0.4, "vy": 0.1}
-OBSTACLE = {"name": "rock", "x": 0.3, "y": 0.2, "vx": -0.5, "vy": 0.0, "radius": 0.25}
+# at rest, like the UAVs: the daemon carries every input to its tick by its age, so only inputs at rest
+# give the same setpoints at every tick of its real clock
+OBSTACLE = {"name": "rock", "x": 0.3, "y": 0.2, "vx": 0.0, "vy": 0.0, "radius": 0.25}
 
 
 def valid_state(i: int) -> dict:

@@ -72,8 +72,11 @@ def test_obstacle_selection_keeps_order_and_dead_reckons() -> None:
     age = np.array([0.1, 1.5, above(EXPIRY)])
     sel = freshness.select_obstacles(rows, age, OBSTACLE_STALE, EXPIRY)
     assert sel.kept.tolist() == [True, True, False]
-    assert sel.rows.tolist() == [[0.0, 0.0, 1.0, -1.0, 0.2], [1.0 + 0.5 * 1.5, 1.0 + 0.0 * 1.5, 0.5, 0.0, 0.3]]
-    assert sel.dr_age_s.tolist() == [0.0, 1.5]
+    # every kept sample carried to the tick by its age, the fresh one (0.1 s) as the stale one (1.5 s)
+    assert sel.rows.tolist() == [[0.0 + 1.0 * 0.1, 0.0 - 1.0 * 0.1, 1.0, -1.0, 0.2],
+                                 [1.0 + 0.5 * 1.5, 1.0 + 0.0 * 1.5, 0.5, 0.0, 0.3]]
+    assert sel.dr_age_s.tolist() == [0.1, 1.5]
+    assert sel.status.tolist() == [freshness.FRESH, freshness.DEAD_RECKONED, freshness.DROPPED]
     assert rows[1, 0] == 1.0  # the input is left alone
 
 
@@ -141,7 +144,8 @@ def test_daemon_and_check_select_and_dead_reckon_the_same_rows(tmp_path: Path, t
     by_name = np.argsort(r.obstacle_names)
     assert sorted(r.obstacle_names) == ["a", "b", "c", "d"]
     np.testing.assert_array_equal(r.obstacles[by_name], obstacles)
-    assert np.asarray(r.obstacle_age_s)[by_name].tolist() == [0.0, 0.0, NOW - (NOW - 1.3), EXPIRY]
+    quantum = [round(a / 1e-4) * 1e-4 for a in (0.1, OBSTACLE_STALE, NOW - (NOW - 1.3), EXPIRY)]  # AGE_QUANTUM_S
+    assert np.asarray(r.obstacle_age_s)[by_name].tolist() == quantum  # every obstacle carried by its age
     held = target_age > TARGET_STALE
     assert (target_row is None) == held == bool(r.reason) == (r.target is None)
     if not held:
