@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from guidance.runtime.ports import free_tcp_port, free_udp_base
+from tests.support.scenarios import flown_low
 from tests.support.wait import wait_until
 
 CMD = [sys.executable, "-m", "guidance"]
@@ -117,7 +118,8 @@ def test_up_interrupted_is_130_not_failed_with_a_gcs_link_and_a_new_run_dir(tmp_
     gcs.settimeout(0.5)
     # In a session of its own, so that the SIGINT below can go to its whole process group, as a terminal's
     # Ctrl-C does: the parts must not get it (they would stop at once, vehicles in the air); up stops them in order.
-    proc = subprocess.Popen([*CMD, "up", "paper-4.1", "-v", "--no-status", "--gcs-port", str(gcs_port)],
+    scenario = flown_low("paper-4.1", tmp_path / "scenario").path  # its name, and so its run directory's, unchanged
+    proc = subprocess.Popen([*CMD, "up", scenario, "-v", "--no-status", "--gcs-port", str(gcs_port)],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
                             start_new_session=True)

@@ -42,6 +42,11 @@ class FoxgloveLive:
         self._context = foxglove.Context()
         self._server = foxglove.start_server(name="swarm-guidance", host=host, port=port, context=self._context)
         self._channels: dict[str, object] = {}
+        # The fixed topics exist before any client connects, so they are in the advertisement every
+        # client gets on connecting. Made at the first sample instead, /tf once never reached a client
+        # that connected at about that moment (30 s without it, on a loaded machine).
+        for topic in (TF_TOPIC, SCENE_TOPIC):
+            self._channel(topic)
         self._lock = threading.Lock()
         self.published = 0
         try:

@@ -19,16 +19,16 @@ import time
 from pathlib import Path
 
 from bench.fault_campaign import fault_figures
-from bench.soak import scenario_copy
 from guidance.app.up import LocalStack
 from sitl.closest import closest_from_log
+from tests.support.scenarios import flown_low
 from tests.support.wait import wait_until
 
 LINK = ["--loss-up", "0.2", "--loss-down", "0.2", "--jitter-ms", "200", "--fault-seed", "7"]
 
 
 def test_swarm_20_over_a_lossy_jittery_link_keeps_its_separation(tmp_path: Path) -> None:
-    sc = scenario_copy("swarm-20", tmp_path, duration_s=22.0)
+    sc = flown_low("swarm-20", tmp_path, duration_s=22.0)
     assert sc.law.lag_s == 0.6 and sc.law.accel_mps2 == 10.0 and sc.run.duration_s == 22.0  # swarm-20's own cap
     stack = LocalStack(sc, tmp_path / "run")
     stack.parts["sitl"].argv.extend(LINK)

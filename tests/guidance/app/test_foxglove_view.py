@@ -31,6 +31,7 @@ from guidance.contracts.keys import Keys
 from guidance.runtime.ports import free_tcp_port
 from guidance.runtime.processes import ChildProcess, cli_argv
 from tests.support.router import client, router
+from tests.support.scenarios import flown_low
 
 CMD = [sys.executable, "-m", "guidance"]
 # foxglove-sdk's server names the protocol foxglove.sdk.v1: foxglove.websocket.v1 renamed, the same
@@ -133,7 +134,8 @@ def test_view_serves_scene_and_fixes_to_a_foxglove_client(tmp_path: Path) -> Non
 
 def test_up_view_serves_the_live_stack(tmp_path: Path) -> None:
     port = free_tcp_port()
-    proc = subprocess.Popen([*CMD, "up", "paper-4.1", "--view", str(port), "--no-status", "--out", str(tmp_path / "run")],
+    scenario = flown_low("paper-4.1", tmp_path).path
+    proc = subprocess.Popen([*CMD, "up", scenario, "--view", str(port), "--no-status", "--out", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])})
     try:

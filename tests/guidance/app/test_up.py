@@ -15,6 +15,7 @@ import pytest
 from guidance.app.up import BATCH_FROM, LocalStack
 from guidance.contracts.scenario import load_scenario
 from guidance.logs.runlog import read_run_log
+from tests.support.scenarios import flown_low
 from tests.support.wait import wait_until
 
 
@@ -38,7 +39,7 @@ def _up(scenario: str, out: Path, timeout: float = 240, *extra: str) -> tuple[su
 def test_up_paper_4_2a_passes_and_leaves_nothing_behind(tmp_path: Path, publish: str) -> None:
     """Per-UAV keys (the default below 100 vehicles) and batches (``--publish batch``: the daemon's
     SetpointBatch, the bridge's StateBatches) fly the same run, and its log checks exactly."""
-    proc, s, pids = _up("paper-4.2a", tmp_path / "run", 240, "--publish", publish)
+    proc, s, pids = _up(flown_low("paper-4.2a", tmp_path).path, tmp_path / "run", 240, "--publish", publish)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert s["passed"] is True and s["failure"] is None
     assert s["min_separation_m"] > 0 and s["min_clearance_m"] > 0  # no collision, never inside the obstacle
@@ -82,7 +83,7 @@ def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
     over repeated runs here it moved between about 1.0 and 1.8 m, against 1.77 m offline
     (before swarm-20 had its lag-aware cap; with it, offline gives 2.16 m).
     """
-    proc, live, pids = _up("swarm-20", tmp_path / "run", timeout=300)
+    proc, live, pids = _up(flown_low("swarm-20", tmp_path).path, tmp_path / "run", timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert not [p for p in pids if _alive(p)]
     off = subprocess.run([sys.executable, "-m", "guidance", "-q", "simulate", "swarm-20", "--json", "--out", "none",
@@ -97,13 +98,9 @@ def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
 
 
 def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> None:
-    base = load_scenario("paper-4.2a")
     # Long enough that the swarm re-converges after the daemon's restart, however slowly a
     # loaded machine starts it (the world's clock runs on while the vehicles hover).
-    text = Path(base.path).read_text().replace("duration_s = 8.0", "duration_s = 24.0")
-    path = tmp_path / "paper-long.toml"
-    path.write_text(text)
-    sc = load_scenario(path)
+    sc = flown_low("paper-4.2a", tmp_path, duration_s=24.0)
     stack = LocalStack(sc, tmp_path / "run")
     try:
         stack.start()

@@ -20,17 +20,15 @@ from pathlib import Path
 
 import pytest
 
-from guidance.contracts.scenario import load_scenario
 from guidance.logs.runlog import read_run_log
+from tests.support.scenarios import flown_low
 
 ROOT = Path(__file__).resolve().parents[3]
 
 
 def _variant(tmp_path: Path, name: str, law_lines: str, duration_s: float) -> Path:
-    src = Path(load_scenario(name).path).read_text()
+    src = Path(flown_low(name, tmp_path / "low", duration_s=duration_s).path).read_text()
     assert "\n[law]\n" in src
-    sc = load_scenario(name)
-    src = src.replace(f"duration_s = {sc.run.duration_s}", f"duration_s = {duration_s}", 1)
     path = tmp_path / f"{name}.toml"
     path.write_text(src.replace("\n[law]\n", f"\n[law]\n{law_lines}\n", 1))
     return path

@@ -22,19 +22,19 @@ from guidance.contracts.scenario import ScenarioError, Security, load_scenario, 
 from guidance.runtime.security.profile import UP_PARTS, write_profile
 from tests.guidance.app.test_up import _alive
 from tests.guidance.app.test_up_signed import KEY_HEX, run_up
+from tests.support.scenarios import flown_low
 
 
 def test_secure_and_signed_up_paper_4_2a_passes_like_the_open_one(tmp_path: Path) -> None:
     """Both halves of the secure stack in one run (each live run costs ~40 s of the suite): Zenoh over
     mutual TLS with access control, and every MAVLink link signed (the key from ``--signing-key-file``, handed
     to the stand-in and the bridge in their environments, never on a command line)."""
-    scenario = tmp_path / "paper-4.2a-secure.toml"
+    scenario = flown_low("paper-4.2a", tmp_path, extra_toml="[security]\nenabled = true\n").path
     key_file = tmp_path / "mavlink.key"
     key_file.write_text(KEY_HEX + "\n")
     key_file.chmod(0o600)
-    scenario.write_text(resolve_scenario_path("paper-4.2a").read_text() + "\n[security]\nenabled = true\n")
     run = tmp_path / "run"
-    rc, stdout, stderr = run_up(str(scenario), "--json", "--out", str(run), "--no-status",
+    rc, stdout, stderr = run_up(scenario, "--json", "--out", str(run), "--no-status",
                                 "--signing-key-file", str(key_file), timeout=240)
     proc = subprocess.CompletedProcess([], rc, stdout, stderr)
     s = json.loads(stdout) if stdout.strip() else {}
