@@ -128,21 +128,22 @@ def wait_subscribed(net: zenoh.Session, *daemons: GuidanceDaemon, out: Collector
     """
     for d in daemons:
         if out is not None:
-            for key in (d.keys.setpoint("0"), d.keys.setpoint_batch("x")):
-                p = d.session.declare_publisher(key)
-                try:
-                    expect_within(lambda: p.matching_status.matching, what=f"the collector's subscriber on {key}")
-                finally:
-                    p.undeclare()
+            _expect_subscribers(d.session, (d.keys.setpoint("0"), d.keys.setpoint_batch("x")), "the collector's")
         token = d.keys.alive_guidance(d.shard)
         expect_within(lambda: any(r.ok is not None for r in net.liveliness().get(token, timeout=1.0)),
                    what=f"the router to know {token}")
-        for key in (d.keys.state("0"), d.keys.state_batch("x"), d.keys.target, d.keys.obstacle("x"), d.keys.world):
-            p = net.declare_publisher(key)
-            try:
-                expect_within(lambda: p.matching_status.matching, what=f"a subscriber on {key}")
-            finally:
-                p.undeclare()
+        _expect_subscribers(net, (d.keys.state("0"), d.keys.state_batch("x"), d.keys.target, d.keys.obstacle("x"),
+                                  d.keys.world), "a")
+
+
+def _expect_subscribers(session: zenoh.Session, keys, whose: str) -> None:  # noqa: ANN001
+    """Wait (bounded) until ``session`` knows a subscriber on each of ``keys``."""
+    for key in keys:
+        p = session.declare_publisher(key)
+        try:
+            expect_within(lambda: p.matching_status.matching, what=f"{whose} subscriber on {key}")
+        finally:
+            p.undeclare()
 
 
 def received(d: GuidanceDaemon) -> int:
