@@ -13,7 +13,14 @@ that stops within the room left:
 with ``g = (d - margin_neighbour) / 2`` toward a neighbour (each of the two takes
 half the gap) and ``g = clearance - margin_obstacle`` toward an obstacle (the obstacle's own
 velocity toward the agent is added: the agent need only not close faster than that). Only
-the closing component is cut: motion across or away is untouched. See docs/swarm-modes.md.
+the closing component is cut: motion across or away is untouched.
+
+The obstacle cap comes last and may force an agent toward a neighbour faster than its half
+(an obstacle sweeping through a packed group). Then that neighbour takes less than its half:
+its own closing speed toward the pressed agent is cut to ``v_safe - excess`` (negative: it
+must make way), and so on down the group, up to ``_PASSES`` rounds, each followed by the
+obstacle cap again. Without it the pressed agent's half was lost and two agents came within
+0.18 r of each other live (swarm-50). See docs/swarm-modes.md.
 """
 
 from __future__ import annotations
@@ -21,9 +28,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["brake_cap", "cap_along", "safe_speed", "unit_towards"]
+__all__ = ["brake_cap", "cap_along", "nearest_neighbours", "safe_speed", "unit_towards"]
 
 _DENSE_MAX = 48
+_PASSES = 10  # rounds of making way (a push passed on through a group), each followed by the obstacle cap
+_PRESSED = 1e-3  # m/s: an agent forced toward a neighbour by more than this beyond its half is pressed
 _NEIGHBOURS = 6  # the nearest this many neighbours each bound the command (a hexagonal ring)
 
 
@@ -49,6 +58,46 @@ def cap_along(u: np.ndarray, n: np.ndarray, limit: np.ndarray) -> np.ndarray:
     return u - excess[:, None] * n
 
 
+def nearest_neighbours(q: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) the indices of each agent's k nearest other agents, nearest first (k < N)."""
+    if q.shape[0] <= _DENSE_MAX:
+        d2 = ((q[:, None, :] - q[None, :, :]) ** 2).sum(axis=2)
+        np.fill_diagonal(d2, np.inf)
+        return np.argsort(d2, axis=1, kind="stable")[:, :k]
+    _, nn = cKDTree(q).query(q, k=k + 1)
+    return nn[:, 1:]
+
+
+def _obstacle_caps(q: np.ndarray, obstacles: np.ndarray, lag_s: float, accel_mps2: float,
+                   margin_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per obstacle, (unit (N, 2) toward it, limit (N,)): the closing speed that stops short of it (its speed added)."""
+    caps = []
+    for ob in obstacles:
+        d, unit, ok = unit_towards(ob[None, 0:2] - q)
+        toward_agent = -(unit[:, 0] * ob[2] + unit[:, 1] * ob[3])  # the obstacle's speed toward the agent
+        limit = safe_speed(d - ob[4] - margin_m, lag_s, accel_mps2) - toward_agent
+        caps.append((unit, np.where(ok, limit, np.inf)))
+    return caps
+
+
+def _apply(u: np.ndarray, caps: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    for unit, limit in caps:
+        u = cap_along(u, unit, limit)
+    return u
+
+
+def _cap_rows(u: np.ndarray, rows: np.ndarray, unit: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """u with :func:`cap_along` applied for each (row, unit, limit) triple, a row's triples one after another."""
+    order = np.argsort(rows, kind="stable")
+    rows, unit, limit = rows[order], unit[order], limit[order]
+    start = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])  # where each row's run of triples begins
+    rank = np.arange(rows.shape[0]) - np.repeat(start, np.diff(np.r_[start, rows.shape[0]]))
+    for r in range(int(rank.max()) + 1 if rank.size else 0):
+        take = rank == r  # at most one triple per row
+        u[rows[take]] = cap_along(u[rows[take]], unit[take], limit[take])
+    return u
+
+
 def brake_cap(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, lag_s: float, accel_mps2: float,
               neighbour_margin_m: float, obstacle_margin_m: float) -> np.ndarray:
     """The commands u (N, 2) capped so each agent can stop short of its nearest neighbours and every obstacle.
@@ -57,22 +106,25 @@ def brake_cap(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, lag_s: float,
     """
     n = q.shape[0]
     out = np.array(u, dtype=np.float64, copy=True)
-    if n >= 2:
-        k = min(_NEIGHBOURS, n - 1)
-        if n <= _DENSE_MAX:
-            d2 = ((q[:, None, :] - q[None, :, :]) ** 2).sum(axis=2)
-            np.fill_diagonal(d2, np.inf)
-            nearest = np.argsort(d2, axis=1, kind="stable")[:, :k]
-        else:
-            _, nn = cKDTree(q).query(q, k=k + 1)
-            nearest = nn[:, 1:]
-        for c in range(k):  # nearest first
-            d, unit, ok = unit_towards(q[nearest[:, c]] - q)
-            limit = np.where(ok, safe_speed((d - neighbour_margin_m) / 2.0, lag_s, accel_mps2), np.inf)
-            out = cap_along(out, unit, limit)
-    for ob in obstacles:
-        d, unit, ok = unit_towards(ob[None, 0:2] - q)
-        toward_agent = -(unit[:, 0] * ob[2] + unit[:, 1] * ob[3])  # the obstacle's speed toward the agent
-        limit = safe_speed(d - ob[4] - obstacle_margin_m, lag_s, accel_mps2) - toward_agent
-        out = cap_along(out, unit, np.where(ok, limit, np.inf))
+    obstacle_caps = _obstacle_caps(q, obstacles, lag_s, accel_mps2, obstacle_margin_m)
+    if n < 2:
+        return _apply(out, obstacle_caps)
+    k = min(_NEIGHBOURS, n - 1)
+    # Agent a[p] closes on agent b[p] along unit[p] at most limit[p]; p = agent * k + rank, nearest first.
+    a = np.repeat(np.arange(n), k)
+    b = nearest_neighbours(q, k).ravel()
+    d, unit, ok = unit_towards(q[b] - q[a])
+    limit = np.where(ok, safe_speed((d - neighbour_margin_m) / 2.0, lag_s, accel_mps2), np.inf)
+    for c in range(k):
+        out = cap_along(out, unit[c::k], limit[c::k])  # rows c::k are every agent once, in agent order
+    out = _apply(out, obstacle_caps)
+    for _ in range(_PASSES):
+        excess = (out[a] * unit).sum(axis=1) - limit
+        pressed = excess > _PRESSED
+        if not pressed.any():
+            break
+        before = out.copy()
+        out = _apply(_cap_rows(out, b[pressed], -unit[pressed], limit[pressed] - excess[pressed]), obstacle_caps)
+        if np.abs(out - before).max() <= _PRESSED:
+            break  # the neighbour has no way to make (an obstacle behind it too): nothing more to pass on
     return out

@@ -19,7 +19,7 @@ from guidance import law, modes
 from guidance.contracts.scenario import Kinematics, Scenario
 from guidance.offline.motion import build_trajectory
 
-__all__ = ["SimResult", "simulate", "step_kinematics"]
+__all__ = ["SimResult", "simulate", "step_kinematics", "world_at"]
 
 
 @dataclass
@@ -63,6 +63,16 @@ def step_kinematics(v: np.ndarray, u: np.ndarray, dt: float, k: Kinematics) -> n
     return v * cap[:, None]
 
 
+def world_at(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The target's positions and velocities (K, 2) and the obstacles' rows (K, M, 5) at each of ``times`` (s)."""
+    tp, tv = build_trajectory(scenario.target, scenario).at(times)
+    obs = np.zeros((times.shape[0], len(scenario.obstacles), 5))
+    for k, spec in enumerate(scenario.obstacles):
+        p, v = build_trajectory(spec.motion, scenario).at(times)
+        obs[:, k] = np.column_stack([p, v, np.full(times.shape[0], spec.radius_m)])
+    return tp, tv, obs
+
+
 def _min_pair_distance(q: np.ndarray) -> float:
     n = q.shape[0]
     if n < 2:
@@ -89,12 +99,7 @@ def simulate(
     log_every = max(1, int(round(1.0 / (scenario.run.log_hz * dt))))
     # The world does not depend on the swarm: evaluate it for every step at once.
     times = np.arange(steps + 1) * dt
-    target_traj = build_trajectory(scenario.target, scenario)
-    tp_all, tv_all = target_traj.at(times)
-    obs_all = np.zeros((steps + 1, len(scenario.obstacles), 5))
-    for k_obs, spec in enumerate(scenario.obstacles):
-        p_o, v_o = build_trajectory(spec.motion, scenario).at(times)
-        obs_all[:, k_obs] = np.column_stack([p_o, v_o, np.full(steps + 1, spec.radius_m)])
+    tp_all, tv_all, obs_all = world_at(scenario, times)
     q = scenario.initial_positions().copy()
     v = np.zeros_like(q)
     n, m = q.shape[0], len(scenario.obstacles)

@@ -318,6 +318,28 @@ def test_brake_cap_cuts_only_the_closing_component() -> None:
     assert got[0, 0] == pytest.approx(lag.safe_speed(np.array([1.0]), 1.15, 2.5)[0] - 2.0)
 
 
+def test_brake_cap_passes_a_push_on_through_a_row() -> None:
+    """An obstacle forces agent 0 toward agent 1 beyond its half: 1 makes way, and then 2 for 1."""
+    from guidance import lag
+
+    q = np.array([[0.0, 0.0], [2.0, 0.0], [3.5, 0.0]])
+    obs = np.array([[-3.0, 0.0, 2.0, 0.0, 1.0]])  # coming at the row at 2 m/s
+    got = lag.brake_cap(np.zeros((3, 2)), q, obs, 1.15, 2.5, 1.25, 1.0)
+    half, half_12 = lag.safe_speed(np.array([(2.0 - 1.25) / 2, (1.5 - 1.25) / 2]), 1.15, 2.5)
+    forced = 2.0 - lag.safe_speed(np.array([2.0 - 1.0]), 1.15, 2.5)[0]  # what the obstacle demands of agent 0
+    assert forced > half  # pressed: agent 0 must close on agent 1 faster than its half of the gap
+    assert got[0, 0] == pytest.approx(forced)
+    # each pair closes at most at two halves: what both stop within, and what agent 1 alone would have broken
+    assert got[0, 0] - got[1, 0] == pytest.approx(2 * half)
+    assert got[1, 0] - got[2, 0] == pytest.approx(2 * half_12)
+    assert got[2, 0] > 0  # agent 2, two away from the obstacle, makes way for agent 1 in turn
+    np.testing.assert_allclose(got[:, 1], 0.0)
+    # nothing pressed, nothing pushed: the row at rest with the obstacle far away stays at rest
+    far = obs.copy()
+    far[0, 0] = -40.0
+    np.testing.assert_allclose(lag.brake_cap(np.zeros((3, 2)), q, far, 1.15, 2.5, 1.25, 1.0), 0.0)
+
+
 def _lag3(**law_changes):
     sc = load_scenario("lag-3")
     sc = msgspec.structs.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=30.0))
