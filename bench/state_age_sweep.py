@@ -35,7 +35,7 @@ def with_seed(name: str, seed: int, out_dir: Path) -> Scenario:
     text, n = re.subn(r"seed = \d+", f"seed = {seed}", Path(base.path).read_text(), count=1)
     if n != 1:
         raise ValueError(f"{base.path}: no placement seed to vary")
-    path = out_dir / f"{name}-{seed}.toml"
+    path = out_dir / f"{Path(base.path).stem}-{seed}.toml"
     path.write_text(text)
     sc = load_scenario(path)
     return msgspec.structs.replace(sc, kinematics=msgspec.structs.replace(sc.kinematics, model="first_order"))
