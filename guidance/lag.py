@@ -115,9 +115,7 @@ def brake_cap(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, lag_s: float,
     b = nearest_neighbours(q, k).ravel()
     d, unit, ok = unit_towards(q[b] - q[a])
     limit = np.where(ok, safe_speed((d - neighbour_margin_m) / 2.0, lag_s, accel_mps2), np.inf)
-    for c in range(k):
-        out = cap_along(out, unit[c::k], limit[c::k])  # rows c::k are every agent once, in agent order
-    out = _apply(out, obstacle_caps)
+    out = _apply(_cap_rows(out, a, unit, limit), obstacle_caps)  # each agent's neighbours nearest first
     for _ in range(_PASSES):
         excess = (out[a] * unit).sum(axis=1) - limit
         pressed = excess > _PRESSED
