@@ -24,7 +24,7 @@ import numpy as np
 
 from guidance import modes
 from guidance.contracts.scenario import Scenario, load_scenario
-from guidance.offline.simulate import step_kinematics, world_at
+from guidance.offline.simulate import min_clearance, min_pair_distance, step_kinematics, world_at
 
 AGES_S = ((0.01, 0.10), (0.03, 0.15))  # state age ranges (s): as measured live, and slower
 
@@ -67,12 +67,9 @@ def fly(sc: Scenario, ages_s: tuple[float, float], rng: np.random.Generator, con
             pending.append((step + late, res.setpoints))
         while pending and pending[0][0] <= step:
             u = pending.pop(0)[1]
-        d = np.hypot(*(q[:, None] - q[None]).transpose(2, 0, 1))
-        np.fill_diagonal(d, np.inf)
-        min_sep = min(min_sep, float(d.min()))
+        min_sep = min(min_sep, min_pair_distance(q))
         if obs.shape[1]:
-            o = obs[step]
-            min_clear = min(min_clear, float((np.hypot(*(q[:, None] - o[None, :, :2]).transpose(2, 0, 1)) - o[None, :, 4]).min()))
+            min_clear = min(min_clear, min_clearance(q, obs[step]))
         v = step_kinematics(v, u, dt, sc.kinematics)
         q = q + v * dt
         q_hist, v_hist = np.roll(q_hist, 1, axis=0), np.roll(v_hist, 1, axis=0)

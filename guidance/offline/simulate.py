@@ -19,7 +19,7 @@ from guidance import law, modes
 from guidance.contracts.scenario import Kinematics, Scenario
 from guidance.offline.motion import build_trajectory
 
-__all__ = ["SimResult", "simulate", "step_kinematics", "world_at"]
+__all__ = ["SimResult", "min_clearance", "min_pair_distance", "simulate", "step_kinematics", "world_at"]
 
 
 @dataclass
@@ -73,7 +73,8 @@ def world_at(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndar
     return tp, tv, obs
 
 
-def _min_pair_distance(q: np.ndarray) -> float:
+def min_pair_distance(q: np.ndarray) -> float:
+    """The distance (m) between the closest two of the agents at q (N, 2); inf below two agents."""
     n = q.shape[0]
     if n < 2:
         return math.inf
@@ -85,6 +86,11 @@ def _min_pair_distance(q: np.ndarray) -> float:
 
     d, _ = cKDTree(q).query(q, k=2)
     return float(d[:, 1].min())
+
+
+def min_clearance(q: np.ndarray, obstacles: np.ndarray) -> float:
+    """The closest any agent at q (N, 2) is to the edge of any obstacle (M, 5) (m; negative inside one)."""
+    return float((np.hypot(*(q[:, None, :] - obstacles[None, :, :2]).transpose(2, 0, 1)) - obstacles[None, :, 4]).min())
 
 
 def simulate(
@@ -136,10 +142,9 @@ def simulate(
             if assigner:
                 assigner.after(ids, res.slot, resolve, t)
         # Extrema at every step, so a near miss between samples is not lost.
-        min_sep = min(min_sep, _min_pair_distance(q))
+        min_sep = min(min_sep, min_pair_distance(q))
         if m:
-            clear = np.hypot(*(q[:, None, :] - obs[None, :, :2]).transpose(2, 0, 1)) - obs[None, :, 4]
-            min_clear = min(min_clear, float(clear.min()))
+            min_clear = min(min_clear, min_clearance(q, obs))
         if capture is None:
             d_tar = np.hypot(*(q - tp).T)
             if d_tar.min() <= capture_r:
