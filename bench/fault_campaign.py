@@ -234,14 +234,6 @@ def phase_timeline(samples, prefix: str) -> dict[int, list[tuple[float, str, str
     return out
 
 
-def _window(series: RunSeries, lo_unix: float, hi_unix: float, unix_of: np.ndarray) -> RunSeries:
-    keep = (unix_of >= lo_unix) & (unix_of <= hi_unix)
-    sp = series.setpoints[keep] if series.setpoints is not None else None
-    br = series.branch[keep] if series.branch is not None else None
-    return RunSeries(series.t[keep], series.ids, series.positions[keep], series.target[keep], series.obstacles[keep],
-                     series.obstacle_names, sp, br)
-
-
 LOST_PHASES = ("link_lost", "error", "landed")
 UNSAMPLED_S = 0.5  # s: a row between two state samples of a UAV further apart than this has no known position
 
@@ -280,7 +272,7 @@ def fault_figures(fault: str, run_log: Path, sc: Scenario, fault_start_unix: flo
     unix_of = np.interp(series.t, st[:, 1], st[:, 0]) if st.size and tg_rx.size else np.zeros_like(series.t)
     hi = fault_end_unix + after_s
     _unknown_where_unsampled(series, unix_of, log.samples, sc.prefix)
-    win = _window(series, fault_start_unix, hi, unix_of)
+    win = series.rows((unix_of >= fault_start_unix) & (unix_of <= hi))
     ext = track_min_separation(win) if win.t.size else None
     timeline = phase_timeline(log.samples, sc.prefix)
     # Lost: in error, or landed, or link_lost without ever flying (or stopping in order) again afterwards.

@@ -43,6 +43,13 @@ class RunSeries:
     setpoints: np.ndarray | None = None  # (K, N, 2) m/s
     branch: np.ndarray | None = None  # (K, N) int8, -1 unknown
 
+    def rows(self, keep: np.ndarray) -> "RunSeries":
+        """The samples where ``keep`` (K,) bool is true: a window of the run, same UAVs and obstacles."""
+        sp = self.setpoints[keep] if self.setpoints is not None else None
+        br = self.branch[keep] if self.branch is not None else None
+        return RunSeries(self.t[keep], self.ids, self.positions[keep], self.target[keep], self.obstacles[keep],
+                         self.obstacle_names, sp, br)
+
 
 def series_from_sim(result) -> RunSeries:  # noqa: ANN001 - guidance.simulate.SimResult
     return RunSeries(result.t, list(result.ids), result.positions, result.target, result.obstacles,
