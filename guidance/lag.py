@@ -26,7 +26,6 @@ obstacle cap again. Without it the pressed agent's half was lost and two agents 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 __all__ = ["brake_cap", "cap_along", "nearest_neighbours", "safe_speed", "unit_towards"]
 
@@ -64,6 +63,8 @@ def nearest_neighbours(q: np.ndarray, k: int) -> np.ndarray:
         d2 = ((q[:, None, :] - q[None, :, :]) ** 2).sum(axis=2)
         np.fill_diagonal(d2, np.inf)
         return np.argsort(d2, axis=1, kind="stable")[:, :k]
+    from scipy.spatial import cKDTree  # loaded at start by guidance.modes, as in guidance.law
+
     _, nn = cKDTree(q).query(q, k=k + 1)
     return nn[:, 1:]
 

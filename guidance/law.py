@@ -23,7 +23,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 __all__ = [
     "LawParams",
@@ -300,6 +299,10 @@ def close_pairs(q: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
         normal_idx = np.flatnonzero(~huge)
         found = [np.zeros((0, 2), dtype=np.int64)]
         if normal_idx.size >= 2:
+            # Imported here: every part that reads a scenario imports this module, most never
+            # need the tree; the daemon and simulate load it at start (guidance.modes).
+            from scipy.spatial import cKDTree
+
             pairs = cKDTree(q[normal_idx]).query_pairs(r, output_type="ndarray")  # |q_ij| <= r
             found.append(normal_idx[pairs.astype(np.int64)].reshape(-1, 2))
         if huge.any():

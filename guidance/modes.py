@@ -45,6 +45,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree  # noqa: F401 - loaded with the rest: no tick pays for guidance.law's first tree
 
 from guidance import lag, law
 

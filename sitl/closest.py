@@ -14,7 +14,6 @@ import re
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 __all__ = ["ClosestApproach", "closest_from_log"]
 
@@ -32,6 +31,13 @@ class ClosestApproach:
         self.at_s = math.nan
         self.pair: tuple[int, int] | None = None
         self._next_s = -math.inf
+        # scipy (about 0.8 s to import) only for a fleet that can need the tree, and here,
+        # at start, not in the middle of the physics loop.
+        self._tree = None
+        if len(self.uav_ids) > DENSE_MAX:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree
 
     def update(self, pos: np.ndarray, in_air: np.ndarray, now: float) -> None:
         """Take the vehicles' positions ``pos`` (n, 3) m at sim time ``now`` (s); ``in_air`` (n,) bool."""
@@ -51,7 +57,7 @@ class ClosestApproach:
             a, b = divmod(k, idx.size)
             d = math.sqrt(float(d2.flat[k]))
         else:
-            dist, nearest = cKDTree(p).query(p, k=2)
+            dist, nearest = self._tree(p).query(p, k=2)
             a = int(np.argmin(dist[:, 1]))
             b = int(nearest[a, 1])
             d = float(dist[a, 1])

@@ -359,6 +359,11 @@ class LocalStack:
         return summary
 
 
+def _import_summary_modules() -> None:
+    import guidance.offline.analysis  # noqa: F401
+    import guidance.offline.plot  # noqa: F401
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from guidance.app.offline import format_summary
 
@@ -404,8 +409,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         finally:
             if stop.is_set():
                 interrupted_st = stack.view.world_st
+            # The summary's modules (matplotlib: about a second) load while the vehicles land.
+            warm = threading.Thread(target=_import_summary_modules, name="warm-summary", daemon=True)
+            warm.start()
             with _updating(live, stack.view, "stopping: the vehicles land"):
                 stack.shutdown()
+            warm.join()
             if fox is not None:
                 fox.close()
     crashed = stack.crashed()

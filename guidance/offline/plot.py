@@ -96,7 +96,9 @@ def run_figure(series: RunSeries, title: str = "", r: float | None = None,
                rho0: float | None = None) -> matplotlib.figure.Figure:
     """The four-panel figure of a run (the caller saves and closes it)."""
     n, m = len(series.ids), series.obstacles.shape[1]
-    fig, axes = plt.subplots(2, 2, figsize=(15, 11), constrained_layout=True)
+    fig, axes = plt.subplots(2, 2, figsize=(15, 11))
+    # Fixed margins: the constrained layout engine took 0.7 of the 1.6 s a PNG took to write.
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.05, top=0.94, wspace=0.15, hspace=0.15)
     (ax_xy, ax_zoom), (ax_d, ax_c) = axes
     t = series.t
     sep, clr = track_min_separation(series), track_min_clearance(series)

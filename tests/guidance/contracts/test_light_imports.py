@@ -1,0 +1,32 @@
+"""Every part reads a scenario and the wire contracts; none should pay for scipy unless it uses it.
+
+scipy takes about 0.8 s of CPU to import here, in each of the four or five processes ``up``
+starts at once on two cores: without it the bridge is ready in about 1 s instead of 3 s.
+The parts that run the law on a clock (daemon, simulate) load it at start instead, so no tick
+pays for the first import.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+
+def _loads_scipy(*modules: str) -> bool:
+    code = "import sys\n" + "".join(f"import {m}\n" for m in modules) + "print('scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    return out.stdout.strip() == "True"
+
+
+@pytest.mark.parametrize("module", ["guidance.contracts.scenario", "guidance.contracts.wire", "sitl.cli", "adapters.cli"])
+def test_contracts_and_the_edge_parts_do_not_import_scipy(module: str) -> None:
+    assert not _loads_scipy(module)
+
+
+def test_the_daemon_loads_the_kd_tree_at_start() -> None:
+    code = ("import sys\nimport guidance.daemon.service\n"
+            "print('scipy.spatial' in sys.modules, 'scipy.optimize' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split() == ["True", "True"]
