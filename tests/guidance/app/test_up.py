@@ -85,13 +85,21 @@ def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
     over repeated runs here it moved between about 1.0 and 1.8 m, against 1.77 m offline
     (before swarm-20 had its lag-aware cap; with it, offline gives 2.16 m).
     """
-    proc, live, pids = _up(flown_low("swarm-20", tmp_path).path, tmp_path / "run", timeout=300)
+    # The offline run (5 s of one core) computes while the live stack boots, arms and climbs.
+    off = subprocess.Popen([sys.executable, "-m", "guidance", "-q", "simulate", "swarm-20", "--json", "--out", "none",
+                            "--kinematics", "first_order", "--control-hz", "20", "--latency-ms", "50", "--no-progress"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        proc, live, pids = _up(flown_low("swarm-20", tmp_path).path, tmp_path / "run", timeout=300)
+        off_out, off_err = off.communicate(timeout=120)
+    finally:
+        if off.poll() is None:
+            off.kill()
+            off.wait()
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert not [p for p in pids if _alive(p)]
-    off = subprocess.run([sys.executable, "-m", "guidance", "-q", "simulate", "swarm-20", "--json", "--out", "none",
-                          "--kinematics", "first_order", "--control-hz", "20", "--latency-ms", "50"],
-                         capture_output=True, text=True, timeout=120)
-    offline = json.loads(off.stdout)
+    assert off.returncode == 0, off_err[-2000:]
+    offline = json.loads(off_out)
     assert live["passed"] is True and offline["passed"] is True
     assert live["min_separation_m"] > 0.5  # no collision: the scenario's criterion
     assert live["min_separation_m"] >= 0.5 * offline["min_separation_m"]
