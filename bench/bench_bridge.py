@@ -39,7 +39,7 @@ duration_s = 600.0
 [swarm]
 count = {n}
 altitude_m = 2.5
-altitude_step_m = 0.5
+altitude_step_m = {step}
 placement = {{ kind = "grid", spacing_m = 3.0 }}
 [target]
 kind = "linear"
@@ -79,7 +79,9 @@ def next_count(sitl: ChildProcess, timeout_s: float = 10.0) -> tuple[float, int]
 def measure(n: int, seconds: float, work: Path) -> dict:
     port_base = free_udp_base(n)
     path = work / f"bench-bridge-{n}.toml"
-    path.write_text(SCENARIO.format(n=n, port_base=port_base))
+    # Layers 0.5 m apart, but all within 40 m of the first: the bridge refuses a take-off above
+    # bridge.max_takeoff_alt_m (50 m), which 0.5 m layers passed from 96 vehicles on.
+    path.write_text(SCENARIO.format(n=n, port_base=port_base, step=min(0.5, 40.0 / max(n - 1, 1))))
     sc = load_scenario(path)
     ids, keys = sc.uav_ids(), Keys(sc.prefix)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
