@@ -24,7 +24,8 @@ import numpy as np
 
 from guidance import modes
 from guidance.contracts.scenario import Scenario, load_scenario
-from guidance.offline.simulate import min_clearance, min_pair_distance, step_kinematics, world_at
+from guidance.offline.analysis import clearances, min_pair_distance
+from guidance.offline.simulate import step_kinematics, world_at
 
 AGES_S = ((0.01, 0.10), (0.03, 0.15))  # state age ranges (s): as measured live, and slower
 
@@ -69,7 +70,7 @@ def fly(sc: Scenario, ages_s: tuple[float, float], rng: np.random.Generator, con
             u = pending.pop(0)[1]
         min_sep = min(min_sep, min_pair_distance(q))
         if obs.shape[1]:
-            min_clear = min(min_clear, min_clearance(q, obs[step]))
+            min_clear = min(min_clear, float(clearances(q, obs[step]).min()))
         v = step_kinematics(v, u, dt, sc.kinematics)
         q = q + v * dt
         q_hist, v_hist = np.roll(q_hist, 1, axis=0), np.roll(v_hist, 1, axis=0)

@@ -21,13 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from guidance import law
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import Criteria
 from guidance.logs.runlog import RunLog
 
-__all__ = ["Extreme", "RunSeries", "clearances", "pairwise_min", "segment_min", "series_from_log", "series_from_sim",
-           "summarize", "track_min_clearance", "track_min_separation"]
+__all__ = ["Extreme", "RunSeries", "clearances", "min_pair_distance", "pairwise_min", "segment_min", "series_from_log",
+           "series_from_sim", "summarize", "track_min_clearance", "track_min_separation"]
 
 
 @dataclass
@@ -152,13 +153,22 @@ def series_from_log(runlog: RunLog) -> RunSeries:
     return RunSeries(t_axis, ids, pos, tg[:, 2:6], obs, names, sp, br)
 
 
-def pairwise_min(q: np.ndarray) -> float:
-    """Smallest distance between two of the points q (N, 2) with finite coordinates; inf if < 2."""
-    q = q[np.all(np.isfinite(q), axis=1)]
-    if q.shape[0] < 2:
+def min_pair_distance(q: np.ndarray) -> float:
+    """The distance (m) between the closest two of the agents at q (N, 2), all finite; inf below two agents."""
+    n = q.shape[0]
+    if n < 2:
         return math.inf
+    if n <= 48:
+        i, j = law.upper_pairs(n)
+        d = q[i] - q[j]
+        return float(np.sqrt(np.min(d[:, 0] ** 2 + d[:, 1] ** 2)))
     d, _ = cKDTree(q).query(q, k=2)
     return float(d[:, 1].min())
+
+
+def pairwise_min(q: np.ndarray) -> float:
+    """Smallest distance between two of the points q (N, 2) with finite coordinates; inf if < 2."""
+    return min_pair_distance(q[np.all(np.isfinite(q), axis=1)])
 
 
 def _sample_min(q: np.ndarray) -> tuple[float, int, int]:

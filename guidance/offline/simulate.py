@@ -15,11 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from guidance import law, modes
+from guidance import modes
 from guidance.contracts.scenario import Kinematics, Scenario
+from guidance.offline.analysis import clearances, min_pair_distance
 from guidance.offline.motion import build_trajectory
 
-__all__ = ["SimResult", "min_clearance", "min_pair_distance", "simulate", "step_kinematics", "world_at"]
+__all__ = ["SimResult", "simulate", "step_kinematics", "world_at"]
 
 
 @dataclass
@@ -73,26 +74,6 @@ def world_at(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndar
     return tp, tv, obs
 
 
-def min_pair_distance(q: np.ndarray) -> float:
-    """The distance (m) between the closest two of the agents at q (N, 2); inf below two agents."""
-    n = q.shape[0]
-    if n < 2:
-        return math.inf
-    if n <= 48:
-        i, j = law.upper_pairs(n)
-        d = q[i] - q[j]
-        return float(np.sqrt(np.min(d[:, 0] ** 2 + d[:, 1] ** 2)))
-    from scipy.spatial import cKDTree
-
-    d, _ = cKDTree(q).query(q, k=2)
-    return float(d[:, 1].min())
-
-
-def min_clearance(q: np.ndarray, obstacles: np.ndarray) -> float:
-    """The closest any agent at q (N, 2) is to the edge of any obstacle (M, 5) (m; negative inside one)."""
-    return float((np.hypot(*(q[:, None, :] - obstacles[None, :, :2]).transpose(2, 0, 1)) - obstacles[None, :, 4]).min())
-
-
 def simulate(
     scenario: Scenario,
     progress: Callable[[float, float], None] | None = None,
@@ -144,7 +125,7 @@ def simulate(
         # Extrema at every step, so a near miss between samples is not lost.
         min_sep = min(min_sep, min_pair_distance(q))
         if m:
-            min_clear = min(min_clear, min_clearance(q, obs))
+            min_clear = min(min_clear, float(clearances(q, obs).min()))
         if capture is None:
             d_tar = np.hypot(*(q - tp).T)
             if d_tar.min() <= capture_r:

@@ -14,19 +14,17 @@ import sys
 import pytest
 
 
-def _loads_scipy(*modules: str) -> bool:
-    code = "import sys\n" + "".join(f"import {m}\n" for m in modules) + "print('scipy' in sys.modules)"
+def _loaded(module: str, *names: str) -> list[bool]:
+    """Whether each of ``names`` is in sys.modules after a fresh interpreter imports ``module``."""
+    code = f"import sys\nimport {module}\nprint(*[n in sys.modules for n in {names!r}])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    return out.stdout.strip() == "True"
+    return [w == "True" for w in out.stdout.split()]
 
 
 @pytest.mark.parametrize("module", ["guidance.contracts.scenario", "guidance.contracts.wire", "sitl.cli", "adapters.cli"])
 def test_contracts_and_the_edge_parts_do_not_import_scipy(module: str) -> None:
-    assert not _loads_scipy(module)
+    assert _loaded(module, "scipy") == [False]
 
 
 def test_the_daemon_loads_the_kd_tree_at_start() -> None:
-    code = ("import sys\nimport guidance.daemon.service\n"
-            "print('scipy.spatial' in sys.modules, 'scipy.optimize' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert out.stdout.split() == ["True", "True"]
+    assert _loaded("guidance.daemon.service", "scipy.spatial", "scipy.optimize") == [True, True]
