@@ -15,6 +15,15 @@ half the gap) and ``g = clearance - margin_obstacle`` toward an obstacle (the ob
 velocity toward the agent is added: the agent need only not close faster than that). Only
 the closing component is cut: motion across or away is untouched.
 
+Toward neighbours the speeds are relative to a common frame velocity (``frame_velocity``; zero by
+default): the swarm modes move the whole formation with the target, and two agents that both
+fly at the target's velocity do not close on each other. The lag is linear in the velocity, so
+two vehicles with the same response that follow the same frame velocity close at the difference
+of their commands; each keeping its half of the gap in that frame keeps the pair apart. Without
+it an agent could not follow a neighbour ahead faster than ``v_safe`` of half the slot gap (1.95
+m/s at chase-150's spacing and ``lag_s = 0.35``, under the target's 3 m/s) and a formation
+chasing a target stretched out behind it. Obstacles are always judged by their own velocity.
+
 The obstacle cap comes last and may force an agent toward a neighbour faster than its half
 (an obstacle sweeping through a packed group). Then that neighbour takes less than its half:
 its own closing speed toward the pressed agent is cut to ``v_safe - excess`` (negative: it
@@ -100,10 +109,13 @@ def _cap_rows(u: np.ndarray, rows: np.ndarray, unit: np.ndarray, limit: np.ndarr
 
 
 def brake_cap(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, lag_s: float, accel_mps2: float,
-              neighbour_margin_m: float, obstacle_margin_m: float) -> np.ndarray:
+              neighbour_margin_m: float, obstacle_margin_m: float,
+              frame_velocity: np.ndarray | None = None) -> np.ndarray:
     """The commands u (N, 2) capped so each agent can stop short of its nearest neighbours and every obstacle.
 
-    q: (N, 2) positions; obstacles: (M, 5) rows ``[x, y, vx, vy, radius]``. Returns a new (N, 2) array.
+    q: (N, 2) positions; obstacles: (M, 5) rows ``[x, y, vx, vy, radius]``; frame_velocity: (2,) m/s,
+    the common velocity neighbours' closing speeds are measured from (default zero). Returns a new
+    (N, 2) array.
     """
     n = q.shape[0]
     out = np.array(u, dtype=np.float64, copy=True)
@@ -116,14 +128,17 @@ def brake_cap(u: np.ndarray, q: np.ndarray, obstacles: np.ndarray, lag_s: float,
     b = nearest_neighbours(q, k).ravel()
     d, unit, ok = unit_towards(q[b] - q[a])
     limit = np.where(ok, safe_speed((d - neighbour_margin_m) / 2.0, lag_s, accel_mps2), np.inf)
-    out = _apply(_cap_rows(out, a, unit, limit), obstacle_caps)  # each agent's neighbours nearest first
+    # The frame's own speed along each pair's unit: a's limit is relative to it, b's (along -unit) too.
+    shift = np.zeros(limit.shape) if frame_velocity is None else unit @ np.asarray(frame_velocity, dtype=np.float64)
+    out = _apply(_cap_rows(out, a, unit, limit + shift), obstacle_caps)  # each agent's neighbours nearest first
     for _ in range(_PASSES):
-        excess = (out[a] * unit).sum(axis=1) - limit
+        excess = (out[a] * unit).sum(axis=1) - shift - limit
         pressed = excess > _PRESSED
         if not pressed.any():
             break
         before = out.copy()
-        out = _apply(_cap_rows(out, b[pressed], -unit[pressed], limit[pressed] - excess[pressed]), obstacle_caps)
+        out = _apply(_cap_rows(out, b[pressed], -unit[pressed], limit[pressed] - excess[pressed] - shift[pressed]),
+                     obstacle_caps)
         if np.abs(out - before).max() <= _PRESSED:
             break  # the neighbour has no way to make (an obstacle behind it too): nothing more to pass on
     return out

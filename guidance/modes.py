@@ -110,7 +110,8 @@ def evaluate(
     """The setpoints of every agent under ``mode``; inputs as :func:`guidance.law.evaluate`.
 
     ``lag_s`` and ``accel_mps2`` (both or neither): the lag-aware option, :func:`guidance.lag.brake_cap`
-    on the mode's commands (margins 0.5 r to the six nearest neighbours, 0.25 rho0 to obstacles), then
+    on the mode's commands (margins 0.5 r to the six nearest neighbours, 0.25 rho0 to obstacles;
+    in modes comoving and slots neighbours' closing speeds are taken in the target's frame), then
     saturated at ``v_max`` again.
 
     ``previous`` (N,) and ``resolve``: mode slots, each agent's slot at the last tick (-1 none)
@@ -124,7 +125,9 @@ def evaluate(
         raise ValueError("lag_s and accel_mps2: give both or neither")
     q = np.asarray(positions, dtype=np.float64)
     obs = np.asarray(obstacles, dtype=np.float64).reshape(-1, 5) if obstacles is not None else _NO_OBSTACLES
-    u = lag.brake_cap(res.setpoints, q, obs, lag_s, accel_mps2, 0.5 * params.r, 0.25 * params.rho0)
+    # Modes comoving and slots fly the formation with the target: neighbours are judged in its frame.
+    frame = None if mode == "paper" else np.asarray(target_vel, dtype=np.float64).reshape(2)
+    u = lag.brake_cap(res.setpoints, q, obs, lag_s, accel_mps2, 0.5 * params.r, 0.25 * params.rho0, frame)
     speed = np.hypot(u[:, 0], u[:, 1])
     over = speed > params.v_max
     u[over] *= (params.v_max / speed[over])[:, None]

@@ -250,6 +250,22 @@ def test_comoving_keeps_up_with_a_turning_target(turning_small, monkeypatch) -> 
     ratio_issue, _, _ = _goal(turning_small, "comoving")
     assert ratio_issue > 1.5
 
+def test_slots_with_the_lag_option_keep_up_with_a_moving_target(turning_small, monkeypatch) -> None:
+    """The option for the loop's latency (chase-150's): the formation still packs round the moving target,
+    because neighbours are judged in the target's frame."""
+    sc = msgspec.structs.replace(turning_small, law=msgspec.structs.replace(turning_small.law, lag_s=0.35,
+                                                                            accel_mps2=30.0))
+    ratio, sep, clear = _goal(sc, "slots")
+    assert ratio <= 1.5 and sep >= 0.4 and clear > 0.0
+    # Judged over the ground instead, an agent may not follow its neighbour ahead at the target's speed.
+    from guidance import lag
+
+    ground = lag.brake_cap
+    monkeypatch.setattr(lag, "brake_cap", lambda *a: ground(*a[:7]))
+    ratio_ground, _, _ = _goal(sc, "slots")
+    assert ratio_ground > ratio + 0.1
+
+
 @pytest.mark.parametrize(("mode", "lag"), [("comoving", False), ("slots", False), ("paper", True), ("slots", True)])
 def test_a_simulated_run_in_a_mode_checks_clean(mode: str, lag: bool, tmp_path: Path) -> None:
     src = Path(load_scenario("paper-4.2a").path).read_text()
@@ -339,6 +355,27 @@ def test_brake_cap_passes_a_push_on_through_a_row() -> None:
     far[0, 0] = -40.0
     np.testing.assert_allclose(lag.brake_cap(np.zeros((3, 2)), q, far, 1.15, 2.5, 1.25, 1.0), 0.0)
 
+
+
+def test_brake_cap_judges_neighbours_in_the_frame_it_is_given() -> None:
+    """Two agents in column, 2.5 m apart, both flying at the target's 3 m/s: in the target's frame neither closes."""
+    from guidance import lag
+
+    q = np.array([[0.0, 0.0], [2.5, 0.0]])
+    u = np.array([[3.0, 0.0], [3.0, 0.0]])
+    half = lag.safe_speed(np.array([(2.5 - 1.25) / 2]), 0.35, 30.0)[0]
+    assert half < 3.0  # judged over the ground, the trailing agent may not follow its neighbour at 3 m/s
+    ground = lag.brake_cap(u, q, np.zeros((0, 5)), 0.35, 30.0, 1.25, 1.0)
+    assert ground[0, 0] == pytest.approx(half)
+    frame = np.array([3.0, 0.0])
+    np.testing.assert_allclose(lag.brake_cap(u, q, np.zeros((0, 5)), 0.35, 30.0, 1.25, 1.0, frame), u)
+    # Relative to the frame the bound is the same as at rest: the trailing agent closes at most by its half.
+    fast = np.array([[9.0, 0.0], [3.0, 0.0]])
+    got = lag.brake_cap(fast, q, np.zeros((0, 5)), 0.35, 30.0, 1.25, 1.0, frame)
+    assert got[0, 0] - frame[0] == pytest.approx(half) and got[1, 0] == 3.0
+    # A frame of zero is the default, bit for bit.
+    np.testing.assert_array_equal(lag.brake_cap(fast, q, np.zeros((0, 5)), 0.35, 30.0, 1.25, 1.0, np.zeros(2)),
+                                  lag.brake_cap(fast, q, np.zeros((0, 5)), 0.35, 30.0, 1.25, 1.0))
 
 def _lag3(**law_changes):
     sc = load_scenario("lag-3")
