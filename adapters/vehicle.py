@@ -131,7 +131,8 @@ class VehicleBridge:
             return
         vn, ve, vd = self.rot.to_swarm(t.vn, t.ve, t.vd)
         try:
-            st = wire.UavState(t=time.time(), id=self.id, x=n, y=e, z=d, vx=vn, vy=ve, vz=vd,
+            # Stamped when the telemetry arrived: a position read late (a busy loop) is as old as that.
+            st = wire.UavState(t=t.pos_rx_wall, id=self.id, x=n, y=e, z=d, vx=vn, vy=ve, vz=vd,
                                mode=t.mode, armed=t.armed, rx_t=t.pos_rx_wall)
         except ValueError as exc:  # absurd telemetry (NaN, beyond limits): not for guidance
             self.states_rejected += 1

@@ -110,7 +110,7 @@ class ZenohIO:
             self._batch_pub = session.declare_publisher(self.keys.state_batch(state_batch_source),
                                                         encoding=zenoh.Encoding(wire.encoding_of(wire.StateBatch)))
         self._batched: dict[int, wire.UavState] = {}
-        self._held_since = 0.0
+        self._held_since = 0.0  # monotonic time the first held state was held (its stamp is its telemetry's arrival)
         self._status_pub = {
             i: session.declare_publisher(self.keys.status(i), encoding=status_enc,
                                          congestion_control=zenoh.CongestionControl.BLOCK)
@@ -238,10 +238,11 @@ class ZenohIO:
             self._state_pub[state.id].put(wire.encode(state))
         else:
             held = self._batched
+            now = time.monotonic()
             if not held:
-                self._held_since = state.t
+                self._held_since = now
             held[state.id] = state  # a newer one of the same UAV replaces it
-            if state.t - self._held_since >= STATE_BATCH_HOLD_S:  # a long pass (many vehicles) must not age them
+            if now - self._held_since >= STATE_BATCH_HOLD_S:  # a long pass (many vehicles) must not age them
                 self.flush_states()
 
     def flush_states(self) -> int:

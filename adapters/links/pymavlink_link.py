@@ -11,6 +11,9 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
+import struct
+import sys
 import time
 
 os.environ.setdefault("MAVLINK20", "1")  # signing and PX4 need MAVLink 2; set before pymavlink loads a dialect
@@ -67,6 +70,10 @@ _WANTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_CO
                      mavlink.MAVLINK_MSG_ID_STATUSTEXT, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
                      mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT})
 HOME_REQUEST_S = 2.0  # REQUEST_MESSAGE(HOME_POSITION) spacing while no home is known
+# Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS; socket(7)), which Python's socket module does not name:
+# the kernel stamps each datagram with the CLOCK_REALTIME of its arrival, read back by recvmsg.
+_SO_TIMESTAMPNS = 35
+_STAMP_SPACE = socket.CMSG_SPACE(16)  # one struct timespec (two 64-bit fields)
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -108,7 +115,8 @@ class PymavlinkLink(Link):
         self._boot = time.monotonic()
         self._compid = 1
         self._base_mode = 0
-        self._fast_out = self._fast_in = False
+        self._fast_out = self._fast_in = self._kernel_stamps = False
+        self._arrived: float | None = None  # the kernel's arrival time (Unix s) of the datagram being read
         self.skipped = 0  # packets not decoded (messages the bridge does not act on)
         self.received = 0  # packets decoded: every valid one that is not skipped (of any sysid)
         self.signature_refused: dict[str, int] = {}  # signed packets refused, by reason (SignatureCheck's)
@@ -142,6 +150,7 @@ class PymavlinkLink(Link):
         # pymavlink's parser, which verifies it (no direct GLOBAL_POSITION_INT decoding).
         self._fast_out = float(mavutil.mavlink.WIRE_PROTOCOL_VERSION) == 2.0
         self._fast_in = self._fast_out and isinstance(self.conn, mavutil.mavudp)
+        self._kernel_stamps = self._fast_in and _stamp_arrivals(self.conn.port)
         self._gpi_direct = not self.signing_key
         self.is_open = True
 
@@ -223,9 +232,14 @@ class PymavlinkLink(Link):
         sock = conn.port
         wanted, skipped, quiet = _WANTED, 0, self.quiet_streams
         learn = conn.udp_server
+        stamps = self._kernel_stamps
         for _ in range(1000):
             try:
-                data, addr = sock.recvfrom(65535)
+                if stamps:
+                    data, anc, _flags, addr = sock.recvmsg(65535, _STAMP_SPACE)
+                    self._arrived = _arrival(anc)
+                else:
+                    data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:  # e.g. ECONNREFUSED on udpout before the peer listens
@@ -264,6 +278,7 @@ class PymavlinkLink(Link):
                 if addr not in conn.clients:
                     conn.clients.add(addr)
                 conn.clients_last_alive[addr] = time.time()
+        self._arrived = None
         self.skipped += skipped
 
     def _end_datagram(self) -> None:
@@ -316,6 +331,10 @@ class PymavlinkLink(Link):
             log.warning("%s: time_boot_ms went back from %d to %d: vehicle rebooted", self.url, t.time_boot_ms, time_boot_ms)
         t.time_boot_ms = time_boot_ms
         t.pos_rx, t.pos_rx_wall = time.monotonic(), time.time()
+        if self._arrived is not None and self._arrived < t.pos_rx_wall:
+            # Read late (the bridge's loop was busy): the position is as old as its arrival, not its reading.
+            t.pos_rx -= t.pos_rx_wall - self._arrived
+            t.pos_rx_wall = self._arrived
         t.pos_count += 1
         t.lat_deg, t.lon_deg = lat * 1e-7, lon * 1e-7
         t.alt_amsl_m, t.rel_alt_m = alt * 1e-3, relative_alt * 1e-3
@@ -589,3 +608,23 @@ class PymavlinkLink(Link):
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(buf)
+
+
+def _stamp_arrivals(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram's arrival on ``sock`` (Linux); False where it cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _arrival(ancdata: list[tuple[int, int, bytes]]) -> float | None:
+    """The arrival time (Unix s) in recvmsg's ancillary data, or None if the kernel gave none."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack_from("@qq", data)
+            return sec + nsec * 1e-9
+    return None

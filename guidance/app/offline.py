@@ -77,6 +77,8 @@ def format_summary(summary: dict, name: str) -> str:
 
     lines = [f"scenario {name}: {summary['agents']} agents, {summary['duration_s']:.2f} s"]
     lines.append(f"  min separation        {m(summary['min_separation_m'])}")
+    if "true_min_separation_m" in summary:  # up on the stand-in: its own positions, every physics step
+        lines.append(f"  ... by the stand-in   {m(summary['true_min_separation_m'])}")
     lines.append(f"  min obstacle clearance {m(summary['min_clearance_m'])}")
     finals = summary["final_distance_m"]
     if len(finals) <= 10:

@@ -348,11 +348,15 @@ class LocalStack:
     def summarize(self) -> dict:
         """Summary and plot of the recorded run, as ``simulate`` gives them."""
         from guidance.logs.runlog import read_run_log
-        from guidance.offline.analysis import series_from_log, summarize
+        from guidance.offline.analysis import series_from_log, summarize, with_true_separation
         from guidance.offline.plot import plot_run
 
         series = series_from_log(read_run_log(self.run_log))
-        summary = summarize(series, self.sc.criteria, self.sc.run.capture_radius_m)
+        summary = summarize(series, self.sc.criteria, self.sc.run.capture_radius_m, r=self.sc.law.r)
+        if self.vehicles == "sitl":  # the stand-in knows where its vehicles were at every step
+            from sitl.closest import closest_from_log
+
+            summary = with_true_separation(summary, closest_from_log(self.out_dir / "sitl.log"), self.sc.criteria)
         plot = self.out_dir / "plot.png"
         plot_run(series, plot, title=f"{self.sc.name} (up: live stack)", r=self.sc.law.r, rho0=self.sc.law.rho0)
         summary.update({"scenario": self.sc.name, "run_log": str(self.run_log), "plot": str(plot)})

@@ -75,7 +75,14 @@ def _interp(sample_t: np.ndarray, values: np.ndarray, at: np.ndarray) -> np.ndar
 
 
 def series_from_log(runlog: RunLog) -> RunSeries:
-    """Align a run log's samples on its target samples."""
+    """Align a run log's samples on its target samples.
+
+    A sample is placed at its receipt by the recorder less what a queue on the way held it back
+    (per key, from the sender's stamps: :class:`guidance.daemon.freshness.QueueLateness`, the
+    daemon's rule): a bridge whose loop stalled publishes the positions it then reads with their
+    arrival stamps, late, and placed at their receipt they would put a moving UAV 0.7 s behind
+    itself (measured: two UAVs judged 0.62 m apart that the stand-in flew 1.19 m apart).
+    """
     keys = Keys(runlog.prefix) if runlog.prefix else None
     if keys is None:
         raise ValueError(f"{runlog.path}: the log names no Zenoh prefix in its metadata")
@@ -85,6 +92,9 @@ def series_from_log(runlog: RunLog) -> RunSeries:
     setpoints: dict[int, list[tuple[float, float, float, int]]] = {}
     obstacles: dict[str, list[tuple[float, float, float, float, float, float]]] = {}
     branch_code = wire.BRANCH_CODES
+    from guidance.daemon.freshness import QueueLateness
+
+    queue = QueueLateness()
     for s in runlog.samples:
         if not s.key.startswith(p):
             continue
@@ -92,24 +102,30 @@ def series_from_log(runlog: RunLog) -> RunSeries:
         try:
             if rest == "target":
                 m = wire.decode(s.payload, wire.Target)
-                target_rows.append((s.log_time_s, m.st if m.st is not None else math.nan, m.x, m.y, m.vx, m.vy))
+                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                target_rows.append((at, m.st if m.st is not None else math.nan, m.x, m.y, m.vx, m.vy))
             elif rest.startswith("state/"):
                 m = wire.decode(s.payload, wire.UavState)
-                states.setdefault(m.id, []).append((s.log_time_s, m.x, m.y))
+                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                states.setdefault(m.id, []).append((at, m.x, m.y))
             elif rest.startswith("states/"):
                 b = wire.decode(s.payload, wire.StateBatch)
+                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, b.t)
                 for i, uid in enumerate(b.ids):
-                    states.setdefault(uid, []).append((s.log_time_s, b.x[i], b.y[i]))
+                    states.setdefault(uid, []).append((at, b.x[i], b.y[i]))
             elif rest.startswith("setpoint/"):
                 m = wire.decode(s.payload, wire.Setpoint)
-                setpoints.setdefault(m.id, []).append((s.log_time_s, m.vx, m.vy, branch_code[m.branch]))
+                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                setpoints.setdefault(m.id, []).append((at, m.vx, m.vy, branch_code[m.branch]))
             elif rest.startswith("setpoints/"):
                 b = wire.decode(s.payload, wire.SetpointBatch)
+                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, b.t)
                 for i, uid in enumerate(b.ids):
-                    setpoints.setdefault(uid, []).append((s.log_time_s, b.vx[i], b.vy[i], b.branch[i]))
+                    setpoints.setdefault(uid, []).append((at, b.vx[i], b.vy[i], b.branch[i]))
             elif rest.startswith("obstacle/"):
                 m = wire.decode(s.payload, wire.ObstacleState)
-                obstacles.setdefault(m.name, []).append((s.log_time_s, m.x, m.y, m.vx, m.vy, m.radius))
+                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                obstacles.setdefault(m.name, []).append((at, m.x, m.y, m.vx, m.vy, m.radius))
         except wire.WireError:
             continue  # a malformed sample in a log is skipped, as the daemon would drop it
     if not target_rows:
@@ -378,6 +394,28 @@ def summarize(series: RunSeries, criteria: Criteria | None = None, capture_radiu
         summary["packing_ratio"] = summary["mean_final_distance_m"] / bound if bound > 0 else None
     summary["criteria"], summary["passed"] = check_criteria(summary, criteria)
     return summary
+
+
+def with_true_separation(summary: dict, truth: dict | None, criteria: Criteria | None) -> dict:
+    """The summary with the stand-in's own closest approach folded in, and judged again.
+
+    ``truth``: ``sitl.closest.closest_from_log``'s ``{"distance_m", "pair", "at_sim_s"}`` (3-D, every
+    physics step, airborne vehicles), or None. The run log's tracks are what telemetry said: on a
+    machine too loaded for the stack, states arrive 0.3 to 0.6 s apart and the closest approach
+    between them is a guess (1.14 m from the log where the stand-in flew two UAVs 0.98 m apart).
+    Separation is judged on the smaller of the two, and both are reported.
+    """
+    if truth is None:
+        return summary
+    out = dict(summary)
+    out["true_min_separation_m"] = truth["distance_m"]
+    out["true_min_separation_at"] = {"value_m": truth["distance_m"], "uavs": list(truth["pair"]),
+                                     "sitl_t_s": truth["at_sim_s"]}
+    est = summary.get("min_separation_m")
+    judged = dict(out)
+    judged["min_separation_m"] = truth["distance_m"] if est is None else min(est, truth["distance_m"])
+    out["criteria"], out["passed"] = check_criteria(judged, criteria)
+    return out
 
 
 def check_criteria(summary: dict, criteria: Criteria | None) -> tuple[dict, bool | None]:

@@ -223,9 +223,10 @@ def test_batched_states_go_out_as_one_state_batch_per_flush(session_factory):
         assert b.ids.tolist() == [5, 4] and b.t == t0 + 0.001
         assert b.x.tolist() == [1.5, 3.0] and b.vy.tolist() == [0.4, 0.0]
         assert batches[1][2].ids.tolist() == [6] and batches[1][2].t == t0 + 0.05
-        # A state that arrives STATE_BATCH_HOLD_S after the first held one sends the batch at once.
+        # A state held STATE_BATCH_HOLD_S after the first held one sends the batch at once.
         io.publish_state(wire.UavState(t=t0 + 1.0, id=4, x=0.0, y=0.0, vx=0.0, vy=0.0))
-        io.publish_state(wire.UavState(t=t0 + 1.0 + STATE_BATCH_HOLD_S, id=6, x=0.0, y=0.0, vx=0.0, vy=0.0))
+        time.sleep(STATE_BATCH_HOLD_S)
+        io.publish_state(wire.UavState(t=t0 + 1.001, id=6, x=0.0, y=0.0, vx=0.0, vy=0.0))
         assert io.flush_states() == 0
         assert wait_until(lambda: len(batches) == 3, 3.0, 0.01)
         assert batches[2][2].ids.tolist() == [4, 6] and batches[2][2].t == t0 + 1.0

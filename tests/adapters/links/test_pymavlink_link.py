@@ -156,6 +156,27 @@ def test_reboot_detected_from_time_boot_ms(pair):
     assert poll(link, lambda: link.telem.pos_count == 3) and link.telem.reboots == 1
 
 
+
+def test_a_position_read_late_is_stamped_with_its_arrival(pair):
+    """A bridge whose loop is busy reads a datagram late: the position is as old as its arrival
+    (the kernel's SO_TIMESTAMPNS, socket(7)), not its reading, so guidance ages it right."""
+    link, peer = pair
+    px4_heartbeat(peer)
+    assert poll(link, lambda: link.telem.sysid == 3)
+    sent_wall, sent_mono = time.time(), time.monotonic()
+    peer.mav.global_position_int_send(60_000, 473977420, 85455940, 498000, 10000, 0, 0, 0, 0)
+    time.sleep(0.4)  # the loop is busy: the datagram waits in the socket's queue
+    read_wall = time.time()
+    assert poll(link, lambda: link.telem.pos_count == 1)
+    assert link.telem.pos_rx_wall == pytest.approx(sent_wall, abs=0.05)
+    assert read_wall - link.telem.pos_rx_wall > 0.35
+    assert link.telem.pos_rx == pytest.approx(sent_mono, abs=0.05)  # the monotonic stamp moved back with it
+    # read at once, it is stamped at once
+    sent_wall = time.time()
+    peer.mav.global_position_int_send(60_100, 473977420, 85455940, 498000, 10000, 0, 0, 0, 0)
+    assert poll(link, lambda: link.telem.pos_count == 2)
+    assert link.telem.pos_rx_wall == pytest.approx(sent_wall, abs=0.05)
+
 def test_signing_both_directions():
     port = free_udp_port()
     link = PymavlinkLink(parse_url(f"udpin:127.0.0.1:{port}"), signing_key=KEY)

@@ -102,9 +102,17 @@ def test_live_swarm_20_against_offline_simulation(tmp_path: Path) -> None:
     offline = json.loads(off_out)
     assert live["passed"] is True and offline["passed"] is True
     assert live["min_separation_m"] > 0.5  # no collision: the scenario's criterion
+    # ... and by the stand-in's own positions at every physics step, which up judges too
+    assert live["true_min_separation_m"] > 0.5
+    assert live["criteria"]["min_separation_m"]["value"] == min(live["min_separation_m"], live["true_min_separation_m"])
     assert live["min_separation_m"] >= 0.5 * offline["min_separation_m"]
     assert abs(live["min_separation_m"] - offline["min_separation_m"]) <= 1.25
     assert min(live["final_distance_m"]) < 5.0  # the target is tracked: it flew 60 m, the front UAV is with it
+    # up reports the swarm's gathering as simulate does: the mean final distance over the packing bound
+    from guidance.modes import packing_bound
+
+    bound = packing_bound(live["agents"], load_scenario("swarm-20").law.r)
+    assert live["packing_ratio"] == pytest.approx(live["mean_final_distance_m"] / bound)
 
 
 def test_daemon_killed_mid_flight_vehicles_hover_then_resume(tmp_path: Path) -> None:

@@ -210,6 +210,48 @@ def test_log_positions_are_interpolated_between_their_own_samples(tmp_path: Path
     assert e is not None and e.value == pytest.approx(0.03, abs=1e-9) and e.t == pytest.approx(0.5, abs=1e-9)
 
 
+def test_log_samples_a_queue_held_back_are_placed_at_their_stamps(tmp_path: Path) -> None:
+    """A bridge whose loop stalled 0.7 s publishes what it then reads, stamped when it arrived: the
+    recorder receives it late, and placed at its receipt a UAV flying east at 3 m/s would sit 2.1 m
+    behind itself (the near miss live: 0.62 m judged where the stand-in flew 1.19 m)."""
+    from guidance.contracts import wire
+    from guidance.contracts.keys import Keys
+    from guidance.logs.runlog import RunLogWriter, read_run_log
+    from guidance.offline.analysis import series_from_log
+
+    keys = Keys("swarm/queue")
+    path = tmp_path / "run.mcap"
+    with RunLogWriter(path, keys.prefix, {"source": "test"}, flush_s=0) as w:
+        for k in range(31):
+            t = 0.05 * k
+            w.write_payload(keys.target, wire.Target(t=t, st=t, x=0.0, y=0.0, vx=0.0, vy=0.0), t + 0.004)
+        for k in range(31):
+            ts = 0.05 * k + 0.001  # arrival at the bridge
+            rx = ts + 0.003 if not 10 <= k < 24 else 1.2 + 0.001 * (k - 10)  # 0.5 to 1.2 s: held, then a burst
+            w.write_payload(keys.state_batch("bridge-1"), wire.StateBatch(
+                t=ts, ids=[1], x=[3.0 * ts], y=[0.0], z=[0.0], vx=[3.0], vy=[0.0], vz=[0.0]), rx)
+    series = series_from_log(read_run_log(path))
+    truth = 3.0 * (series.t + 0.001)  # each state arrives 1 ms after the target sample of the same receipt
+    inside = (series.t > 0.06) & (series.t < 1.45)
+    np.testing.assert_allclose(series.positions[inside, 0, 0], truth[inside], atol=1e-6)
+
+
+def test_the_stand_ins_closest_approach_is_judged_with_the_logs() -> None:
+    from guidance.contracts.scenario import Criteria
+    from guidance.offline.analysis import check_criteria, with_true_separation
+
+    c = Criteria(min_separation_m=1.0)
+    base = {"min_separation_m": 1.14, "min_clearance_m": None, "final_distance_m": [3.0], "capture_time_s": 1.0}
+    base["criteria"], base["passed"] = check_criteria(base, c)
+    assert base["passed"] is True
+    got = with_true_separation(base, {"distance_m": 0.98, "pair": [15, 135], "at_sim_s": 33.6}, c)
+    assert got["passed"] is False and got["criteria"]["min_separation_m"]["value"] == 0.98
+    assert got["min_separation_m"] == 1.14 and got["true_min_separation_m"] == 0.98  # both reported
+    assert got["true_min_separation_at"] == {"value_m": 0.98, "uavs": [15, 135], "sitl_t_s": 33.6}
+    ok = with_true_separation(base, {"distance_m": 1.3, "pair": [1, 2], "at_sim_s": 5.0}, c)
+    assert ok["passed"] is True and ok["criteria"]["min_separation_m"]["value"] == 1.14  # the log's, smaller
+    assert with_true_separation(base, None, c) is base
+
 @pytest.mark.parametrize("n", [30, 120])  # dense blocks; KD-tree candidates (above 48 agents)
 def test_closest_approach_at_a_lone_sample_between_nans_is_found(n: int) -> None:
     # Agent 4 is heard once only, 0.05 m from agent 5 (unknown, NaN, before and after): no
