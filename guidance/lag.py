@@ -15,14 +15,16 @@ half the gap) and ``g = clearance - margin_obstacle`` toward an obstacle (the ob
 velocity toward the agent is added: the agent need only not close faster than that). Only
 the closing component is cut: motion across or away is untouched.
 
-Toward neighbours the speeds are relative to a common frame velocity (``frame_velocity``; zero by
-default): the swarm modes move the whole formation with the target, and two agents that both
-fly at the target's velocity do not close on each other. The lag is linear in the velocity, so
-two vehicles with the same response that follow the same frame velocity close at the difference
-of their commands; each keeping its half of the gap in that frame keeps the pair apart. Without
-it an agent could not follow a neighbour ahead faster than ``v_safe`` of half the slot gap (1.95
-m/s at chase-150's spacing and ``lag_s = 0.35``, under the target's 3 m/s) and a formation
-chasing a target stretched out behind it. Obstacles are always judged by their own velocity.
+Toward neighbours the speeds may be taken relative to a common frame velocity (``frame_velocity``;
+zero by default): the swarm modes move the whole formation with the target, and two agents that
+both fly at the target's velocity do not close on each other. Two vehicles with the same linear
+response that follow the same frame velocity close at the difference of their commands, so each
+keeping its half of the gap in that frame keeps the pair apart. Over the ground an agent cannot
+follow a neighbour ahead faster than ``v_safe`` of half the slot gap (1.95 m/s at chase-150's
+spacing and ``lag_s = 0.35``, under the target's 3 m/s), and a formation chasing a target
+stretches out behind it. The frame is for vehicles that follow it alike: with a 1 s lag at
+2.5 m/s^2 (lag-20) it let agents into an obstacle (docs/swarm-modes.md). Obstacles are always
+judged by their own velocity.
 
 The obstacle cap comes last and may force an agent toward a neighbour faster than its half
 (an obstacle sweeping through a packed group). Then that neighbour takes less than its half:

@@ -103,6 +103,7 @@ def evaluate(
     slot_spacing: float = SLOT_SPACING,
     lag_s: float | None = None,
     accel_mps2: float | None = None,
+    lag_frame: str = "ground",
     previous: np.ndarray | None = None,
     resolve: bool = True,
     checked: bool = True,
@@ -111,8 +112,8 @@ def evaluate(
 
     ``lag_s`` and ``accel_mps2`` (both or neither): the lag-aware option, :func:`guidance.lag.brake_cap`
     on the mode's commands (margins 0.5 r to the six nearest neighbours, 0.25 rho0 to obstacles;
-    in modes comoving and slots neighbours' closing speeds are taken in the target's frame), then
-    saturated at ``v_max`` again.
+    ``lag_frame`` "target", modes comoving and slots only: neighbours' closing speeds taken in the
+    target's frame, else over the ground), then saturated at ``v_max`` again.
 
     ``previous`` (N,) and ``resolve``: mode slots, each agent's slot at the last tick (-1 none)
     and whether the assignment may be solved again (:class:`SlotAssigner`); None: solved afresh.
@@ -125,8 +126,11 @@ def evaluate(
         raise ValueError("lag_s and accel_mps2: give both or neither")
     q = np.asarray(positions, dtype=np.float64)
     obs = np.asarray(obstacles, dtype=np.float64).reshape(-1, 5) if obstacles is not None else _NO_OBSTACLES
-    # Modes comoving and slots fly the formation with the target: neighbours are judged in its frame.
-    frame = None if mode == "paper" else np.asarray(target_vel, dtype=np.float64).reshape(2)
+    if lag_frame not in ("ground", "target") or (lag_frame == "target" and mode == "paper"):
+        raise ValueError(f"lag_frame {lag_frame!r}: expected 'ground', or 'target' in modes comoving and slots")
+    # Modes comoving and slots fly the formation with the target: there, optionally, neighbours are
+    # judged in its frame (valid for vehicles that follow the frame alike: docs/swarm-modes.md).
+    frame = np.asarray(target_vel, dtype=np.float64).reshape(2) if lag_frame == "target" else None
     u = lag.brake_cap(res.setpoints, q, obs, lag_s, accel_mps2, 0.5 * params.r, 0.25 * params.rho0, frame)
     speed = np.hypot(u[:, 0], u[:, 1])
     over = speed > params.v_max
@@ -137,7 +141,8 @@ def evaluate(
 
 def options(spec: object) -> dict[str, float | None]:
     """The keyword options of :func:`evaluate` from a scenario's ``[law]`` section (``Scenario.law``)."""
-    return {"slot_spacing": spec.slot_spacing, "lag_s": spec.lag_s, "accel_mps2": spec.accel_mps2}  # type: ignore[attr-defined]
+    return {"slot_spacing": spec.slot_spacing, "lag_s": spec.lag_s, "accel_mps2": spec.accel_mps2,  # type: ignore[attr-defined]
+            "lag_frame": spec.lag_frame}  # type: ignore[attr-defined]
 
 
 def _evaluate_mode(positions: np.ndarray, target_pos: np.ndarray, target_vel: np.ndarray, obstacles: np.ndarray,

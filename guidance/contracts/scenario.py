@@ -209,11 +209,17 @@ class Law(_Section):
     # the vehicle can stop short of its nearest neighbours and the obstacles. Unset: off.
     lag_s: Positive | None = None
     accel_mps2: Positive | None = None
+    # The frame the lag-aware option judges neighbours' closing speeds in: "ground", or "target"
+    # (modes comoving and slots, which fly the formation with the target; docs/swarm-modes.md).
+    lag_frame: Literal["ground", "target"] = "ground"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if (self.lag_s is None) != (self.accel_mps2 is None):
             raise ValueError("lag_s: give it together with accel_mps2 (the lag-aware option needs both)")
+        if self.lag_frame == "target" and (self.mode == "paper" or self.lag_s is None):
+            raise ValueError('lag_frame: "target" needs mode "comoving" or "slots" and the lag-aware option '
+                             "(lag_s, accel_mps2)")
 
     def params(self) -> LawParams:
         return LawParams(**{f.name: getattr(self, f.name) for f in dataclasses.fields(LawParams)})

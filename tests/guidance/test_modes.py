@@ -250,19 +250,17 @@ def test_comoving_keeps_up_with_a_turning_target(turning_small, monkeypatch) -> 
     ratio_issue, _, _ = _goal(turning_small, "comoving")
     assert ratio_issue > 1.5
 
-def test_slots_with_the_lag_option_keep_up_with_a_moving_target(turning_small, monkeypatch) -> None:
-    """The option for the loop's latency (chase-150's): the formation still packs round the moving target,
-    because neighbours are judged in the target's frame."""
-    sc = msgspec.structs.replace(turning_small, law=msgspec.structs.replace(turning_small.law, lag_s=0.35,
-                                                                            accel_mps2=30.0))
-    ratio, sep, clear = _goal(sc, "slots")
-    assert ratio <= 1.5 and sep >= 0.4 and clear > 0.0
-    # Judged over the ground instead, an agent may not follow its neighbour ahead at the target's speed.
-    from guidance import lag
+def test_slots_with_the_lag_option_keep_up_with_a_moving_target(turning_small) -> None:
+    """The option for the loop's latency (chase-150's, lag_frame "target"): the formation still packs round
+    the moving target, because neighbours are judged in the target's frame."""
+    def with_cap(frame: str):
+        law_ = msgspec.structs.replace(turning_small.law, mode="slots", lag_s=0.35, accel_mps2=30.0, lag_frame=frame)
+        return msgspec.structs.replace(turning_small, law=law_)
 
-    ground = lag.brake_cap
-    monkeypatch.setattr(lag, "brake_cap", lambda *a: ground(*a[:7]))
-    ratio_ground, _, _ = _goal(sc, "slots")
+    ratio, sep, clear = _goal(with_cap("target"), "slots")
+    assert ratio <= 1.5 and sep >= 0.4 and clear > 0.0
+    # Judged over the ground (the default), an agent may not follow its neighbour ahead at the target's speed.
+    ratio_ground, _, _ = _goal(with_cap("ground"), "slots")
     assert ratio_ground > ratio + 0.1
 
 
@@ -295,7 +293,9 @@ def test_scenario_law_mode_is_validated(tmp_path: Path) -> None:
 
     src = Path(load_scenario("paper-4.2a").path).read_text()
     assert load_scenario("paper-4.2a").law.mode == "paper"  # the default
-    for bad in ('mode = "flock"', "slot_spacing = 0.5"):
+    for bad in ('mode = "flock"', "slot_spacing = 0.5", 'lag_frame = "target"',  # mode paper: no target frame
+                'mode = "slots"\nlag_frame = "target"',  # without the lag-aware option
+                'mode = "slots"\nlag_s = 0.3\naccel_mps2 = 2.0\nlag_frame = "body"'):
         path = tmp_path / "bad.toml"
         path.write_text(src.replace("\n[law]\n", f"\n[law]\n{bad}\n"))
         with pytest.raises(ScenarioError, match="law"):
