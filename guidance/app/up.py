@@ -338,7 +338,7 @@ class LocalStack:
         self.session = self.router = None
 
     def crashed(self) -> list[str]:
-        return [p.name for p in self.parts.values() if p.returncode not in (0, None)]
+        return [p.name for p in self.parts.values() if p.failed()]
 
     def watched(self) -> dict[str, ChildProcess]:
         """Every process whose death ends the run: the parts and the real SITL instances."""

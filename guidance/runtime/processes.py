@@ -91,6 +91,7 @@ class ChildProcess:
         self.cwd = cwd
         self.popen: subprocess.Popen | None = None
         self._kept_text: str | None = None  # the log's text once a temporary log is removed
+        self._stop_signal: int | None = None  # the signal stop() sent for a controlled stop
 
     def start(self, log: logging.Logger | None = None) -> "ChildProcess":
         """Start the child (once); with ``log``, say so with its PID. Returns self."""
@@ -121,6 +122,12 @@ class ChildProcess:
 
     def alive(self) -> bool:
         return self.popen is not None and self.popen.poll() is None
+
+    def failed(self) -> bool:
+        """It exited with an error: not 0, and not the signal a controlled stop sent it (a child
+        stopped while it still started, before its handler was installed, dies of that signal)."""
+        rc = self.returncode
+        return rc not in (0, None) and not (self._stop_signal is not None and rc == -self._stop_signal)
 
     def log_text(self) -> str:
         """Everything the child has written so far ("" before it started)."""
@@ -171,6 +178,8 @@ class ChildProcess:
         """``sig`` by PID (a controlled stop), SIGKILL after ``timeout_s`` (s); its exit code (None if never started)."""
         if self.popen is None:
             return None
+        if self.popen.poll() is None:
+            self._stop_signal = sig
         rc = stop_child(self.popen, timeout_s, sig, log=log)
         if log is not None:
             log.info("%s stopped (exit %s)", self.name, rc)

@@ -31,7 +31,7 @@ SCENARIOS = ["paper-4.1", "paper-4.2a", "paper-4.2b", "paper-4.2c", "crossing", 
              # metre scale: multicopters, lagging vehicles, the real-autopilot scenarios, large swarms and the modes
              "swarm-20", "swarm-50", "swarm-200", "lag-3", "lag-20", "real-3", "real-10",
              "moving-100", "chase-150", "weave-120"]
-_NO_LAG = {"lag_s": None, "accel_mps2": None}
+_NO_LAG = {"lag_s": None, "accel_mps2": None, "lag_frame": "ground"}
 OFF = {"obstacle": {"xi2": 1e-9, **_NO_LAG}, "neighbour": {"r": 0.005, **_NO_LAG},
        "both": {"xi2": 1e-9, "r": 0.005, **_NO_LAG}}
 # Scenarios whose obstacle never enters the influence band, so obstacle avoidance off changes nothing.
