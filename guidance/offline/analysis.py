@@ -25,7 +25,8 @@ from guidance import law
 from guidance.contracts import wire
 from guidance.contracts.keys import Keys
 from guidance.contracts.scenario import Criteria
-from guidance.logs.runlog import RunLog
+from guidance.daemon.freshness import QueueLateness
+from guidance.logs.runlog import LogSample, RunLog
 
 __all__ = ["Extreme", "RunSeries", "clearances", "min_pair_distance", "pairwise_min", "segment_min", "series_from_log",
            "series_from_sim", "summarize", "track_min_clearance", "track_min_separation"]
@@ -92,9 +93,12 @@ def series_from_log(runlog: RunLog) -> RunSeries:
     setpoints: dict[int, list[tuple[float, float, float, int]]] = {}
     obstacles: dict[str, list[tuple[float, float, float, float, float, float]]] = {}
     branch_code = wire.BRANCH_CODES
-    from guidance.daemon.freshness import QueueLateness
-
     queue = QueueLateness()
+
+    def placed(s: LogSample, stamp: float) -> float:
+        """The sample's receipt less what a queue held it back (from its sender's stamp ``stamp``)."""
+        return s.log_time_s - queue.lateness(s.key, s.log_time_s, stamp)
+
     for s in runlog.samples:
         if not s.key.startswith(p):
             continue
@@ -102,29 +106,29 @@ def series_from_log(runlog: RunLog) -> RunSeries:
         try:
             if rest == "target":
                 m = wire.decode(s.payload, wire.Target)
-                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                at = placed(s, m.t)
                 target_rows.append((at, m.st if m.st is not None else math.nan, m.x, m.y, m.vx, m.vy))
             elif rest.startswith("state/"):
                 m = wire.decode(s.payload, wire.UavState)
-                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                at = placed(s, m.t)
                 states.setdefault(m.id, []).append((at, m.x, m.y))
             elif rest.startswith("states/"):
                 b = wire.decode(s.payload, wire.StateBatch)
-                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, b.t)
+                at = placed(s, b.t)
                 for i, uid in enumerate(b.ids):
                     states.setdefault(uid, []).append((at, b.x[i], b.y[i]))
             elif rest.startswith("setpoint/"):
                 m = wire.decode(s.payload, wire.Setpoint)
-                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                at = placed(s, m.t)
                 setpoints.setdefault(m.id, []).append((at, m.vx, m.vy, branch_code[m.branch]))
             elif rest.startswith("setpoints/"):
                 b = wire.decode(s.payload, wire.SetpointBatch)
-                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, b.t)
+                at = placed(s, b.t)
                 for i, uid in enumerate(b.ids):
                     setpoints.setdefault(uid, []).append((at, b.vx[i], b.vy[i], b.branch[i]))
             elif rest.startswith("obstacle/"):
                 m = wire.decode(s.payload, wire.ObstacleState)
-                at = s.log_time_s - queue.lateness(s.key, s.log_time_s, m.t)
+                at = placed(s, m.t)
                 obstacles.setdefault(m.name, []).append((at, m.x, m.y, m.vx, m.vy, m.radius))
         except wire.WireError:
             continue  # a malformed sample in a log is skipped, as the daemon would drop it
